@@ -1,0 +1,57 @@
+"""``goalreach service robot``: the simulated robot on the bus."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+from services.robot.core import SimRobot
+from services.robot.node import RobotNode
+from shared.bus import Bus
+from shared.runtime import serve
+from shared.settings import Settings, SettingsError
+
+
+def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
+    parser = parser or argparse.ArgumentParser(prog="goalreach service robot", description=__doc__)
+    parser.add_argument("--terrain", choices=["asphalt", "soft"], help="overrides GOALREACH_TERRAIN")
+    parser.add_argument("--seed", type=int, help="sensor-noise seed; overrides GOALREACH_SEED")
+    parser.add_argument("--pose", default="0,0,0", help="initial x,y,theta in m, m, rad")
+    parser.add_argument(
+        "--wait-for",
+        default=os.environ.get("GOALREACH_ROBOT_WAIT_FOR", "actuator"),
+        help="lockstep: services that must be alive before robot time runs (comma-separated)",
+    )
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        settings = Settings.from_env(os.environ)
+        updates: dict[str, object] = {}
+        if args.terrain:
+            updates["terrain"] = args.terrain
+        if args.seed is not None:
+            updates["seed"] = args.seed
+        settings = settings.with_updates(**updates)
+        values = [float(v) for v in args.pose.split(",")]
+        if len(values) != 3:
+            raise SettingsError(f"--pose needs x,y,theta, got {args.pose!r}")
+        pose = (values[0], values[1], values[2])
+    except (SettingsError, ValueError) as exc:
+        sys.stderr.write(f"goalreach service robot: {exc}\n")
+        return 2
+    wait_for = {s.strip() for s in args.wait_for.split(",") if s.strip()}
+
+    def build(bus: Bus) -> RobotNode:
+        robot = SimRobot(terrain=settings.terrain)
+        robot.reset(seed=settings.seed, pose=pose)
+        return RobotNode(bus, settings, robot, wait_for)
+
+    return serve("robot", settings, build)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

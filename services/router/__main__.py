@@ -1,0 +1,32 @@
+"""``python -m services.router --listen tcp/127.0.0.1:7447``: run a Zenoh router."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from services.router.node import run_router
+from shared.runtime import setup_logging, stop_event_on_signals
+
+
+def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
+    parser = parser or argparse.ArgumentParser(prog="goalreach router", description=__doc__)
+    parser.add_argument("--listen", action="append", help="endpoint, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    parser.add_argument(
+        "--connect", action="append", default=[], help="another router to link to (repeatable)"
+    )
+    parser.add_argument("--config", help="a Zenoh JSON5 config file applied first")
+    parser.add_argument("--log-level", default="INFO")
+    return parser
+
+
+def main(argv: list[str] | None = None, args: argparse.Namespace | None = None) -> int:
+    args = args or build_parser().parse_args(argv)
+    setup_logging(args.log_level, "router")
+    stop = stop_event_on_signals()
+    run_router(args.listen or ["tcp/127.0.0.1:7447"], args.connect, stop, args.config)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

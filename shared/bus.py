@@ -1,0 +1,284 @@
+"""The one place that turns settings into a Zenoh session, and typed pub/sub on top of it.
+
+Every service opens its session with :func:`open_session` and talks through :class:`Bus`, which encodes
+and decodes the message models of :mod:`shared.messages` on the keys of :mod:`shared.keys`. A payload
+that fails validation is logged (rate-limited) and dropped; it never reaches a service's core.
+
+Zenoh runs subscriber callbacks on its own threads. Our callbacks only decode and hand the message on
+(usually into an :class:`Inbox` that the service's single worker thread drains), so no service logic runs
+on a Zenoh thread and no callback blocks.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import threading
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from typing import Any, Generic, TypeVar
+
+import zenoh
+
+from shared.keys import Topic, alive_key, alive_pattern, key, parse_alive_key, parse_key
+from shared.messages import TOPIC_MODELS, Message, MessageError, decode, encode
+from shared.settings import BusSettings
+
+log = logging.getLogger(__name__)
+
+# Low-rate topics where a lost message changes what the system does.
+EVENT_TOPICS = frozenset(
+    {
+        Topic.MISSION_GOAL,
+        Topic.MISSION_CONTROL,
+        Topic.TRANSITION,
+        Topic.GOAL_EVENT,
+        Topic.FAULT,
+        Topic.FAULT_EVENT,
+        Topic.ACTIVE_GOAL,
+    }
+)
+
+M = TypeVar("M", bound=Message)
+
+
+def zenoh_config(bus: BusSettings) -> zenoh.Config:
+    """Build a ``zenoh.Config`` from bus settings: optional file first, then mode, endpoints, scouting."""
+    conf = zenoh.Config.from_file(str(bus.config_file)) if bus.config_file else zenoh.Config()
+    conf.insert_json5("mode", json.dumps(bus.mode))
+    if bus.connect:
+        conf.insert_json5("connect/endpoints", json.dumps(bus.connect))
+        conf.insert_json5("connect/timeout_ms", json.dumps(round(bus.connect_timeout_s * 1000)))
+        conf.insert_json5("connect/exit_on_failure", "true")
+    listen = bus.listen
+    if not listen and bus.mode == "peer":
+        # Peers gossip their listening locators so others can connect directly. Zenoh's default,
+        # tcp/[::]:0, fails on IPv4-only hosts; stay on loopback when the whole network is loopback.
+        loopback = all("127.0.0.1" in ep or "localhost" in ep for ep in bus.connect)
+        listen = ["tcp/127.0.0.1:0"] if loopback else ["tcp/0.0.0.0:0"]
+    if listen:
+        conf.insert_json5("listen/endpoints", json.dumps(listen))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(bus.multicast_scouting))
+    return conf
+
+
+@contextmanager
+def open_session(bus: BusSettings) -> Iterator[zenoh.Session]:
+    """Open a Zenoh session for the settings and close it on exit (an unclosed session can hang exit)."""
+    session = zenoh.open(zenoh_config(bus))
+    try:
+        yield session
+    finally:
+        session.close()
+
+
+class _RateLimitedLog:
+    """Log the first drop of each kind, then at most one summary line every ``period_s``."""
+
+    def __init__(self, period_s: float = 5.0) -> None:
+        self._period_s = period_s
+        self._last: dict[str, float] = {}
+        self._count: dict[str, int] = {}
+        self._lock = threading.Lock()
+
+    def warn(self, kind: str, text: str) -> None:
+        now = time.monotonic()
+        with self._lock:
+            self._count[kind] = self._count.get(kind, 0) + 1
+            last = self._last.get(kind)
+            if last is not None and now - last < self._period_s:
+                return
+            self._last[kind] = now
+            count = self._count[kind]
+        log.warning("dropped message (%d so far): %s", count, text)
+
+
+class TypedPublisher(Generic[M]):
+    """Publishes one topic's messages; stamps ``seq`` from its own counter when the caller leaves it 0."""
+
+    def __init__(self, publisher: zenoh.Publisher, topic: Topic) -> None:
+        self._publisher = publisher
+        self.topic = topic
+        self._seq = 0
+        self._lock = threading.Lock()
+
+    def put(self, msg: M) -> None:
+        with self._lock:
+            if msg.seq == 0:
+                msg = msg.model_copy(update={"seq": self._seq})
+            self._seq += 1
+            self._publisher.put(encode(msg))
+
+    def close(self) -> None:
+        self._publisher.undeclare()
+
+
+@dataclass(frozen=True)
+class Received:
+    """A decoded message with where it came from."""
+
+    topic: Topic
+    robot_id: str
+    msg: Message
+
+
+class Inbox:
+    """A single FIFO that several subscriptions feed and one worker thread drains."""
+
+    def __init__(self) -> None:
+        self._queue: queue.SimpleQueue[Any] = queue.SimpleQueue()
+
+    def push(self, item: Any) -> None:
+        self._queue.put(item)
+
+    def get(self, timeout_s: float | None) -> Any | None:
+        try:
+            return self._queue.get(timeout=timeout_s)
+        except queue.Empty:
+            return None
+
+
+class Bus:
+    """Typed publish/subscribe and liveliness for one robot over an open session."""
+
+    def __init__(self, session: zenoh.Session, robot_id: str, service: str) -> None:
+        self.session = session
+        self.robot_id = robot_id
+        self.service = service
+        self._entities: list[Any] = []
+        self._drops = _RateLimitedLog()
+
+    # -- publishing --------------------------------------------------------------------------------
+
+    def publisher(self, topic: Topic, *, robot_id: str | None = None) -> TypedPublisher[Any]:
+        """Declare a publisher for ``topic``.
+
+        Every topic shares one priority so that messages a session sends on different topics keep their
+        order on the link (the planner's goal event must not overtake its reference). Streams drop under
+        congestion rather than block the sender; rare events block so that none is lost. Express: no
+        batching delay, the control loop is latency-bound.
+        """
+        congestion = zenoh.CongestionControl.BLOCK if topic in EVENT_TOPICS else zenoh.CongestionControl.DROP
+        pub = self.session.declare_publisher(
+            key(robot_id or self.robot_id, topic), congestion_control=congestion, express=True
+        )
+        typed: TypedPublisher[Any] = TypedPublisher(pub, topic)
+        self._entities.append(pub)
+        return typed
+
+    # -- subscribing -------------------------------------------------------------------------------
+
+    def subscribe(
+        self, topic: Topic, on_message: Callable[[Received], None], *, robot_id: str | None = None
+    ) -> zenoh.Subscriber[None]:
+        """Subscribe to ``topic`` of one robot (``robot_id="*"`` for every robot)."""
+        model = TOPIC_MODELS[topic]
+        rid = robot_id or self.robot_id
+        key_expr = f"goalreach/{rid}/{topic.value}" if rid == "*" else key(rid, topic)
+
+        def callback(sample: zenoh.Sample) -> None:
+            try:
+                sender, _ = parse_key(str(sample.key_expr))
+                msg = decode(model, sample.payload.to_bytes())
+            except (MessageError, ValueError) as exc:
+                self._drops.warn(topic.value, f"{sample.key_expr}: {exc}")
+                return
+            on_message(Received(topic, sender, msg))
+
+        sub = self.session.declare_subscriber(key_expr, callback)
+        self._entities.append(sub)
+        return sub
+
+    def subscribe_into(self, inbox: Inbox, *topics: Topic, robot_id: str | None = None) -> None:
+        """Feed every message of ``topics`` into ``inbox`` as :class:`Received` items."""
+        for topic in topics:
+            self.subscribe(topic, inbox.push, robot_id=robot_id)
+
+    # -- liveliness --------------------------------------------------------------------------------
+
+    def serve_ping(self) -> None:
+        """Echo ``diag/ping/<service>`` on ``diag/pong/<service>``: raw round trips to this process."""
+        base = f"goalreach/{self.robot_id}/diag"
+        pong = self.session.declare_publisher(f"{base}/pong/{self.service}", express=True)
+        # Echoing is a single non-blocking put, so it is done on Zenoh's thread to measure the bus alone.
+        sub = self.session.declare_subscriber(
+            f"{base}/ping/{self.service}", lambda sample: pong.put(sample.payload.to_bytes())
+        )
+        self._entities.extend([pong, sub])
+
+    def declare_alive(self) -> zenoh.LivelinessToken:
+        """Hold this service's liveliness token until the bus is closed."""
+        token = self.session.liveliness().declare_token(alive_key(self.robot_id, self.service))
+        self._entities.append(token)
+        return token
+
+    def watch_alive(
+        self, on_change: Callable[[str, str, bool], None], *, robot_id: str | None = None
+    ) -> zenoh.Subscriber[None]:
+        """Call ``on_change(robot_id, service, alive)`` for tokens present now and every later change."""
+
+        def callback(sample: zenoh.Sample) -> None:
+            try:
+                rid, service = parse_alive_key(str(sample.key_expr))
+            except ValueError:
+                return
+            on_change(rid, service, sample.kind == zenoh.SampleKind.PUT)
+
+        sub = self.session.liveliness().declare_subscriber(
+            alive_pattern(robot_id or self.robot_id), callback, history=True
+        )
+        self._entities.append(sub)
+        return sub
+
+    def close(self) -> None:
+        """Undeclare everything this bus declared (the session stays open)."""
+        for entity in reversed(self._entities):
+            try:
+                entity.undeclare()
+            except zenoh.ZError:
+                # Already gone with a closing session; nothing left to release.
+                pass
+        self._entities.clear()
+
+
+class AliveSet:
+    """Thread-safe set of (robot_id, service) pairs whose liveliness tokens are present."""
+
+    def __init__(self) -> None:
+        self._alive: set[tuple[str, str]] = set()
+        self._lock = threading.Lock()
+        self._changed = threading.Condition(self._lock)
+
+    def update(self, robot_id: str, service: str, alive: bool) -> None:
+        with self._changed:
+            if alive:
+                self._alive.add((robot_id, service))
+            else:
+                self._alive.discard((robot_id, service))
+            self._changed.notify_all()
+
+    def is_alive(self, robot_id: str, service: str) -> bool:
+        with self._lock:
+            return (robot_id, service) in self._alive
+
+    def services(self, robot_id: str) -> set[str]:
+        with self._lock:
+            return {s for r, s in self._alive if r == robot_id}
+
+    def robots(self) -> set[str]:
+        with self._lock:
+            return {r for r, _ in self._alive}
+
+    def wait_for(self, robot_id: str, services: set[str], timeout_s: float) -> bool:
+        """Block until every service of ``services`` is alive for ``robot_id``; False on timeout."""
+        deadline = time.monotonic() + timeout_s
+        with self._changed:
+            while not services <= {s for r, s in self._alive if r == robot_id}:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._changed.wait(left)
+            return True

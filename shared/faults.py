@@ -1,0 +1,80 @@
+"""When injected faults take effect and expire: one schedule used by every service that applies faults.
+
+The target service (the localization for pose faults, the robot for wheel faults) keeps a
+:class:`FaultSchedule`. Triggers are evaluated by the target itself, in robot time, so an ``at_goal`` or
+``at_time`` fault fires at the same point of a lockstep run however fast the machine is.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from shared.messages import Fault, FaultKind
+
+
+@dataclass
+class ActiveFault:
+    """A fault in effect since ``applied_at_s`` (robot time)."""
+
+    fault: Fault
+    applied_at_s: float
+
+    def expired(self, now_s: float) -> bool:
+        duration = self.fault.duration_s
+        return duration is not None and now_s >= self.applied_at_s + duration - 1e-9
+
+
+@dataclass
+class FaultSchedule:
+    """Pending and active faults of one service, filtered to the kinds it handles."""
+
+    kinds: frozenset[FaultKind]
+    pending: list[Fault] = field(default_factory=list)
+    active: list[ActiveFault] = field(default_factory=list)
+    goals_reached: set[int] = field(default_factory=set)
+
+    def accepts(self, fault: Fault) -> bool:
+        return fault.kind in self.kinds or fault.kind == FaultKind.CLEAR
+
+    def add(self, fault: Fault) -> bool:
+        """Queue a fault; False when this service does not handle its kind."""
+        if not self.accepts(fault):
+            return False
+        self.pending.append(fault)
+        return True
+
+    def goal_reached(self, goal_index: int) -> None:
+        """Record a goal event (``at_goal`` triggers fire on the next :meth:`update`)."""
+        if goal_index >= 0:
+            self.goals_reached.add(goal_index)
+
+    def update(self, now_s: float) -> tuple[list[ActiveFault], list[ActiveFault]]:
+        """Fire due triggers and expire finished faults; return (newly applied, newly cleared)."""
+        applied: list[ActiveFault] = []
+        cleared: list[ActiveFault] = []
+        still: list[Fault] = []
+        for fault in self.pending:
+            trig = fault.trigger
+            due = (
+                trig.type == "now"
+                or (trig.type == "at_time" and trig.at_s is not None and now_s >= trig.at_s - 1e-9)
+                or (trig.type == "at_goal" and trig.goal_index in self.goals_reached)
+            )
+            if not due:
+                still.append(fault)
+            elif fault.kind == FaultKind.CLEAR:
+                cleared.extend(self.active)
+                self.active = []
+            else:
+                entry = ActiveFault(fault, now_s)
+                self.active.append(entry)
+                applied.append(entry)
+        self.pending = still
+        for entry in list(self.active):
+            if entry.expired(now_s):
+                self.active.remove(entry)
+                cleared.append(entry)
+        return applied, cleared
+
+    def of_kind(self, kind: FaultKind) -> list[ActiveFault]:
+        return [a for a in self.active if a.fault.kind == kind]

@@ -1,0 +1,385 @@
+"""Message models of every bus topic (BRIEF section 3), shared by the services and the HTTP API.
+
+Encoding is the JSON of the model. Every message carries ``stamp_s`` (robot time, s) and ``seq`` (a
+per-publisher counter). Physical fields carry their unit in their name. Models forbid unknown fields and
+non-finite numbers, so a malformed or out-of-contract message fails :func:`decode` and is dropped by the
+receiving node instead of reaching its core.
+
+Wheel order everywhere: 0 front-left, 1 front-right, 2 rear-left, 3 rear-right.
+"""
+
+from __future__ import annotations
+
+from enum import StrEnum
+from typing import Annotated, Literal, TypeVar
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from shared.keys import Topic
+
+N_WHEELS = 4
+LEFT_WHEELS = (0, 2)
+RIGHT_WHEELS = (1, 3)
+
+FourFloats = Annotated[list[float], Field(min_length=N_WHEELS, max_length=N_WHEELS)]
+WheelIndex = Annotated[int, Field(ge=0, lt=N_WHEELS)]
+Stamp = Annotated[float, Field(ge=0.0, description="robot time, s")]
+Seq = Annotated[int, Field(ge=0, description="per-publisher message counter")]
+
+
+class MessageError(ValueError):
+    """A payload that does not match its topic's message model."""
+
+
+class Message(BaseModel):
+    """Base of every bus message."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
+
+    stamp_s: Stamp
+    seq: Seq = 0
+
+
+# --- robot <-> actuator ---------------------------------------------------------------------------
+
+
+class WheelState(Message):
+    """Measured wheel state, published by the robot at 100 Hz of robot time."""
+
+    wheel_speed_mps: FourFloats = Field(description="measured rim speed r * omega_wheel per wheel, m/s")
+    drive_pressure_pa: FourFloats | None = Field(
+        default=None, description="motor load pressure per wheel, Pa (when the robot has the sensors)"
+    )
+    watchdog_tripped: bool = Field(default=False, description="drives neutral and brakes on: no command")
+    lockstep: bool = Field(default=False, description="the robot waits for the answering wheel_cmd")
+
+
+class ActuatorTelemetry(BaseModel):
+    """Per-wheel internals of the actuator law, carried with each wheel command."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
+
+    v_d_mps: FourFloats = Field(description="desired rim speed per wheel, m/s")
+    e_mps: FourFloats = Field(description="tracking error v - v_d per wheel, m/s")
+    u_ff: FourFloats = Field(description="feedforward part of the drive command")
+    u_fb: FourFloats = Field(description="feedback part of the drive command")
+    chi_hat: FourFloats = Field(description="adaptive variable of the RAC law")
+    barrier_saturated: bool = Field(default=False, description="E >= O: log barrier saturated and flagged")
+
+
+class WheelCmd(Message):
+    """Normalized drive commands u in [-1, 1] per wheel; ``stamp_s`` echoes the wheel state answered."""
+
+    u: FourFloats = Field(description="normalized valve/pump command per wheel, dimensionless")
+    telemetry: ActuatorTelemetry | None = None
+
+    @model_validator(mode="after")
+    def _check_range(self) -> WheelCmd:
+        if any(abs(x) > 1.0 for x in self.u):
+            raise ValueError("drive commands must lie in [-1, 1]")
+        return self
+
+
+# --- robot -> localization ------------------------------------------------------------------------
+
+
+class Truth(Message):
+    """Ground-truth planar state of the simulated robot (absent on a real robot)."""
+
+    x_m: float
+    y_m: float
+    theta_rad: float
+    v_mps: float = Field(description="body forward speed, m/s")
+    omega_radps: float = Field(description="body yaw rate, rad/s")
+
+
+class TrackingState(StrEnum):
+    """Visual SLAM tracking states (ORB-SLAM3 vocabulary)."""
+
+    NOT_INITIALIZED = "NOT_INITIALIZED"
+    OK = "OK"
+    RECENTLY_LOST = "RECENTLY_LOST"
+    LOST = "LOST"
+
+
+class Pose(Message):
+    """Planar pose estimate x_msr = [x, y, theta], published once per camera frame (20 Hz).
+
+    The localization publishes a message for every frame it processes: when tracking is lost it sends
+    ``valid = false`` with its tracking state, so consumers can tell a lost track from a silent process.
+    """
+
+    x_m: float
+    y_m: float
+    theta_rad: float
+    valid: bool = True
+    tracking: TrackingState = TrackingState.OK
+    resets: int = Field(default=0, ge=0, description="map resets since start")
+    source: str = Field(default="standin", max_length=32)
+
+
+# --- planner <-> supervisor <-> actuator ----------------------------------------------------------
+
+
+class Reference(Message):
+    """The planner's (v, omega) reference for the pose with the same stamp, plus diagnostics."""
+
+    v_mps: float
+    omega_radps: float
+    valid: bool = Field(default=True, description="false when the planner had no pose or no goal")
+    goal_index: int = Field(default=-1, ge=-1)
+    mission_id: str = Field(default="", max_length=64)
+    goal_reached: bool = Field(default=False, description="goal reached and robot at rest")
+    d_m: float = Field(default=0.0, ge=0.0, description="distance to the goal, m")
+    e_rad: float = Field(default=0.0, description="heading error, rad")
+    state_index: int = Field(default=-1, ge=-1, description="flattened Q-table state")
+    action_raw: int = Field(default=-1, ge=-1, description="greedy action of the Q-table")
+    action_exec: int = Field(default=-1, ge=-1, description="action after hysteresis / zero-lock")
+    hysteresis_active: bool = False
+    zero_lock_active: bool = False
+
+
+class Mode(StrEnum):
+    """Supervisor modes (paper's section 3.3)."""
+
+    RUN = "RUN"
+    WARNING = "WARNING"
+    BRAKE = "BRAKE"
+    SAFE_RETURN = "SAFE_RETURN"
+
+
+class Command(Message):
+    """Gated body reference for the actuator, with the safety circle's E and O for the RAC barrier."""
+
+    v_mps: float
+    omega_radps: float
+    E_m: float = Field(ge=0.0, description="distance of the pose from the safety-circle centre, m")
+    O_m: float = Field(gt=0.0, description="safety-circle radius, m")
+    mode: Mode = Mode.RUN
+
+
+class Point(BaseModel):
+    """A planar point in the world frame, m."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
+
+    x: float = Field(ge=-1.0e4, le=1.0e4, description="m")
+    y: float = Field(ge=-1.0e4, le=1.0e4, description="m")
+
+
+class FailurePolicy(StrEnum):
+    """What the supervisor does when a goal is aborted (Brake on a fault, cancelled)."""
+
+    SAFE_RETURN = "safe_return"  # the paper: latch, return to the safe site
+    SKIP = "skip"  # mark the goal aborted and continue with the next one after an acknowledge
+
+
+class MissionGoal(Message):
+    """A goal sequence for the supervisor to execute, replacing any mission in progress."""
+
+    mission_id: str = Field(min_length=1, max_length=64)
+    goals: list[Point] = Field(min_length=1, max_length=1000)
+    safe_site: Point = Point(x=0.0, y=0.0)
+    goal_tol_m: float = Field(default=0.10, gt=0.0, le=5.0)
+    on_failure: FailurePolicy = FailurePolicy.SAFE_RETURN
+    start_index: int = Field(default=0, ge=0)
+
+    @model_validator(mode="after")
+    def _check_start(self) -> MissionGoal:
+        if self.start_index >= len(self.goals):
+            raise ValueError("start_index must point at one of the goals")
+        return self
+
+
+class MissionControl(Message):
+    """Operator control of the mission in progress."""
+
+    mission_id: str = Field(min_length=1, max_length=64)
+    op: Literal["cancel", "acknowledge"]
+
+
+class ActiveGoal(Message):
+    """The goal the planner pursues now; ``active = false`` means hold still."""
+
+    active: bool
+    mission_id: str = Field(default="", max_length=64)
+    goal_index: int = Field(default=-1, ge=-1, description="-1 for the safe site or no goal")
+    x_m: float = 0.0
+    y_m: float = 0.0
+    goal_tol_m: float = Field(default=0.10, gt=0.0)
+    is_safe_site: bool = False
+
+
+class SupervisorState(Message):
+    """Supervisor state, published every T_s."""
+
+    mode: Mode
+    reason: str = Field(max_length=64, description="reason code of the last transition")
+    rho: float = Field(ge=0.0, description="E / O")
+    E_m: float = Field(ge=0.0)
+    O_m: float = Field(gt=0.0)
+    latched: bool = False
+    mission_id: str = Field(default="", max_length=64)
+    goal_index: int = Field(default=-1, ge=-1, description="index of the active goal, -1 if none")
+    goals_done: int = Field(default=0, ge=0)
+    active_goal: ActiveGoal | None = None
+
+
+class Transition(Message):
+    """One supervisor mode change."""
+
+    from_mode: Mode
+    to_mode: Mode
+    reason: str = Field(max_length=64)
+    detail: str = Field(default="", max_length=256)
+    mission_id: str = Field(default="", max_length=64)
+    goal_index: int = Field(default=-1, ge=-1)
+
+
+class GoalStatus(StrEnum):
+    REACHED = "reached"
+    ABORTED = "aborted"
+
+
+class GoalEvent(Message):
+    """A goal reached (and the robot at rest) or aborted; ``final`` is where the robot rests."""
+
+    mission_id: str = Field(default="", max_length=64)
+    goal_index: int = Field(ge=-1, description="-1 for the safe site")
+    is_safe_site: bool = False
+    goal: Point
+    final: Point
+    error_m: float = Field(ge=0.0)
+    status: GoalStatus = GoalStatus.REACHED
+
+
+# --- faults ---------------------------------------------------------------------------------------
+
+
+class FaultKind(StrEnum):
+    """Fault vocabulary (PX4-style: off, stuck, garbage, wrong, delayed), plus wheel faults."""
+
+    POSE_JUMP = "pose_jump"  # wrong: the pose jumps by ``magnitude`` m
+    HEADING_JUMP = "heading_jump"  # wrong: the heading jumps by ``magnitude`` rad
+    POSE_DROPOUT = "pose_dropout"  # off: tracking lost, no valid pose
+    POSE_FREEZE = "pose_freeze"  # stuck: the same pose repeats
+    POSE_NOISE = "pose_noise"  # garbage: white noise of std ``magnitude`` m on the position
+    POSE_DELAY = "pose_delay"  # delayed: poses arrive ``magnitude`` s late
+    WHEEL_STUCK = "wheel_stuck"  # wheel ``wheel`` seizes
+    WHEEL_POWER_LOSS = "wheel_power_loss"  # wheel ``wheel``'s drive delivers no flow
+    CLEAR = "clear"  # clear every active fault of the receiving services
+
+
+POSE_FAULTS = frozenset(
+    {
+        FaultKind.POSE_JUMP,
+        FaultKind.HEADING_JUMP,
+        FaultKind.POSE_DROPOUT,
+        FaultKind.POSE_FREEZE,
+        FaultKind.POSE_NOISE,
+        FaultKind.POSE_DELAY,
+    }
+)
+WHEEL_FAULTS = frozenset({FaultKind.WHEEL_STUCK, FaultKind.WHEEL_POWER_LOSS})
+
+
+class FaultTrigger(BaseModel):
+    """When a fault takes effect: now, on arrival at goal K (0-based), or at a robot time."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
+
+    type: Literal["now", "at_goal", "at_time"] = "now"
+    goal_index: int | None = Field(default=None, ge=0)
+    at_s: float | None = Field(default=None, ge=0.0, description="robot time, s")
+
+    @model_validator(mode="after")
+    def _check(self) -> FaultTrigger:
+        if self.type == "at_goal" and self.goal_index is None:
+            raise ValueError("an at_goal trigger needs goal_index")
+        if self.type == "at_time" and self.at_s is None:
+            raise ValueError("an at_time trigger needs at_s")
+        return self
+
+
+class Fault(Message):
+    """A fault to inject. Pose faults go to the localization, wheel faults to the robot."""
+
+    fault_id: str = Field(min_length=1, max_length=64)
+    kind: FaultKind
+    wheel: WheelIndex | None = None
+    magnitude: float | None = Field(default=None, ge=0.0, description="m, rad or s by kind")
+    duration_s: float | None = Field(default=None, gt=0.0, description="robot time; None = until cleared")
+    trigger: FaultTrigger = FaultTrigger()
+
+    @model_validator(mode="after")
+    def _check(self) -> Fault:
+        if self.kind in WHEEL_FAULTS and self.wheel is None:
+            raise ValueError(f"{self.kind.value} needs a wheel index 0-3")
+        if self.kind not in WHEEL_FAULTS and self.wheel is not None:
+            raise ValueError(f"{self.kind.value} takes no wheel index")
+        return self
+
+
+class FaultEvent(Message):
+    """Reported by the service that applied (or cleared) a fault."""
+
+    fault_id: str = Field(max_length=64)
+    kind: FaultKind
+    action: Literal["armed", "applied", "cleared"]
+    service: str = Field(max_length=32)
+
+
+class Telemetry(Message):
+    """Actuator tracking summary at 20 Hz for the dashboard: body reference against measurement."""
+
+    v_ref_mps: float
+    omega_ref_radps: float
+    v_meas_mps: float
+    omega_meas_radps: float
+    wheel_speed_mps: FourFloats
+    u: FourFloats
+    chi_hat: FourFloats
+
+
+TOPIC_MODELS: dict[Topic, type[Message]] = {
+    Topic.WHEEL_STATE: WheelState,
+    Topic.WHEEL_CMD: WheelCmd,
+    Topic.TRUTH: Truth,
+    Topic.POSE: Pose,
+    Topic.REFERENCE: Reference,
+    Topic.COMMAND: Command,
+    Topic.MISSION_GOAL: MissionGoal,
+    Topic.MISSION_CONTROL: MissionControl,
+    Topic.ACTIVE_GOAL: ActiveGoal,
+    Topic.SUPERVISOR: SupervisorState,
+    Topic.TRANSITION: Transition,
+    Topic.GOAL_EVENT: GoalEvent,
+    Topic.FAULT: Fault,
+    Topic.FAULT_EVENT: FaultEvent,
+    Topic.TELEMETRY: Telemetry,
+}
+
+M = TypeVar("M", bound=Message)
+
+
+def encode(msg: Message) -> bytes:
+    """Serialize a message for the bus."""
+    return msg.model_dump_json().encode()
+
+
+def decode(model: type[M], payload: bytes) -> M:
+    """Parse and validate a payload; raise :class:`MessageError` saying what was wrong."""
+    try:
+        return model.model_validate_json(payload)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        where = ".".join(str(p) for p in first.get("loc", ())) or "<root>"
+        raise MessageError(f"{model.__name__}: {where}: {first.get('msg', 'invalid')}") from exc
+
+
+def decode_topic(topic: Topic, payload: bytes) -> Message:
+    """Parse a payload with the model of its topic."""
+    model = TOPIC_MODELS.get(topic)
+    if model is None:
+        raise MessageError(f"topic {topic.value} has no JSON message model")
+    return decode(model, payload)

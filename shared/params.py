@@ -1,0 +1,216 @@
+"""The paper's parameter tables as typed defaults, grouped by layer (BRIEF section 6).
+
+The defaults below are the paper's values; ``shared/profiles/paper.toml`` writes the same values out and a
+test checks that the two agree. A profile file overrides any subset; an improvement of ours is a separate
+named profile, measured side by side with ``paper``. Values the paper does not give are marked
+*decision* and explained in the README.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+PROFILE_DIR = Path(__file__).resolve().parent / "profiles"
+
+
+class ParamsError(ValueError):
+    """A profile that cannot be found, parsed or validated."""
+
+
+class _Group(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+
+class PlannerParams(_Group):
+    """Table 2: constraints and parameters of the Q-learning planner."""
+
+    dt_s: float = Field(0.05, gt=0)
+    episodes: int = Field(30000, gt=0)
+    eval_episodes: int = Field(1000, gt=0)
+    goal_tol_m: float = Field(0.10, gt=0)
+    start_min_dist_m: float = Field(0.20, ge=0)
+    workspace_bound_m: float = Field(25.0, gt=0, description="workspace is [-b, b] x [-b, b]")
+    grid_res_m: float = Field(1.0, gt=0)
+    n_theta: int = Field(24, gt=0)
+    n_v: int = Field(4, gt=0)
+    n_omega: int = Field(5, gt=0)
+    v_min_mps: float = 0.0
+    v_max_mps: float = 0.25
+    omega_min_radps: float = -0.15
+    omega_max_radps: float = 0.15
+    a_v_min_mps2: float = -0.10
+    a_v_max_mps2: float = 0.10
+    a_omega_min_radps2: float = -0.02
+    a_omega_max_radps2: float = 0.02
+    da_v_mps2: float = Field(0.10, gt=0)
+    da_omega_radps2: float = Field(0.02, gt=0)
+    e_db_rad: float = 0.01
+    omega_db_radps: float = 0.001
+    k_ws: float = 1.2
+    e_lock_rad: float = 0.03
+    d_lock_m: float = 0.30
+    alpha: float = Field(0.10, gt=0, le=1)
+    gamma: float = Field(0.95, gt=0, lt=1)
+    eps0: float = Field(1.0, ge=0, le=1)
+    eps_final: float = Field(1.0e-3, ge=0, le=1)
+    # decision: the paper gives a 1.0 m resolution and +/-25 m bounds but no N_d; distances beyond
+    # d_max fall in the last bin.
+    n_d: int = Field(36, gt=0)
+    d_max_m: float = Field(36.0, gt=0)
+    # decision: the paper names a timeout but not its length.
+    episode_timeout_s: float = Field(200.0, gt=0)
+    # decision: the angular braking bound a_omega^B of the predictive stopping term.
+    a_omega_brake_radps2: float = Field(0.02, gt=0)
+
+
+class RewardWeights(_Group):
+    """Section 4: weights and thresholds of the task and shaping reward terms."""
+
+    k_d: float = 5.0
+    k_theta: float = 6.0
+    k_v: float = 0.08
+    k_lat: float = 0.9
+    k_omega: float = 0.28
+    k_av: float = 0.10
+    k_aomega: float = 0.10
+    k_step: float = 0.04
+    k_timeout: float = 3.0
+    k_omega_flip: float = 0.85
+    k_head_inc: float = 0.25
+    k_head_stall: float = 0.03
+    de_head_rad: float = 0.02
+    k_omega_stop: float = 1.5
+    e_pad_rad: float = 0.01
+    k_omega_sign: float = 0.8
+
+
+class DnnParams(_Group):
+    """Table 4: feedforward network and its SCG training (MATLAB ``trainscg`` semantics)."""
+
+    hidden_sizes: tuple[int, ...] = (320, 210, 105)
+    train_ratio: float = Field(0.34, gt=0, lt=1)
+    val_ratio: float = Field(0.33, gt=0, lt=1)
+    test_ratio: float = Field(0.33, gt=0, lt=1)
+    goal: float = Field(1.0e-6, ge=0)
+    min_grad: float = Field(1.0e-10, ge=0)
+    max_epochs: int = Field(500, gt=0)
+    # trainscg defaults the paper keeps (REFERENCES section 1)
+    max_fail: int = Field(6, gt=0)
+    sigma: float = Field(5.0e-5, gt=0)
+    lambda_: float = Field(5.0e-7, gt=0)
+
+    @model_validator(mode="after")
+    def _ratios(self) -> DnnParams:
+        if abs(self.train_ratio + self.val_ratio + self.test_ratio - 1.0) > 1e-9:
+            raise ValueError("train, validation and test ratios must sum to 1")
+        return self
+
+
+class RacParams(_Group):
+    """Section 4: gains of the robust adaptive feedback law."""
+
+    epsilon: float = Field(1.0, gt=0)
+    gamma: float = Field(0.01, gt=0)
+    delta: float = Field(0.2, gt=0)
+    # decision: the paper only requires chi_hat(0) > 0.
+    chi_hat0: float = Field(1.0, gt=0)
+    rate_hz: float = Field(100.0, gt=0)
+
+
+class SupervisorParams(_Group):
+    """Table 11: safety-supervisor parameters."""
+
+    T_s: float = Field(0.05, gt=0)
+    eps_s_m: float = Field(0.10, gt=0)
+    rho_warn: float = Field(0.85, gt=0, lt=1)
+    a_v_b_mps2: float = Field(0.10, gt=0)
+    a_omega_b_radps2: float = Field(0.02, gt=0)
+    dp_max_m: float = Field(0.10, gt=0)
+    dtheta_max_rad: float = Field(0.10, gt=0)
+    T_lost_s: float = Field(0.50, gt=0)
+    d_s_m: float = Field(0.10, gt=0)
+    # decision: the paper gives no safety offset zeta; 2.0 m keeps the start of every segment of both
+    # field sequences (safe-return leg included) below rho_warn.
+    zeta_m: float = Field(2.0, gt=0)
+    # decision: bound on the measured pose rate for the guard-band check eps_s > zeta_msr * T_s.
+    zeta_msr_mps: float = Field(0.5, gt=0)
+    # decision: Warning scales the reference linearly from 1 at rho_warn down to this at E = O - eps_s.
+    warn_scale_min: float = Field(0.3, gt=0, le=1)
+
+
+class CollectionParams(_Group):
+    """Section 4.1: the data-collection envelope of the actuator dataset."""
+
+    samples: int = Field(1_000_000, gt=0)
+    v_max_mps: float = Field(0.35, gt=0)
+    omega_max_radps: float = Field(0.15, gt=0)
+    a_v_max_mps2: float = Field(0.10, gt=0)
+    a_omega_max_radps2: float = Field(0.02, gt=0)
+    asphalt_fraction: float = Field(0.5, ge=0, le=1)
+    # decision: the paper low-pass filters every sensor-derived signal but gives no time constant.
+    lowpass_tau_s: float = Field(0.05, gt=0)
+
+
+class LocalizationParams(_Group):
+    """The pose stand-in: SLAM-like error model (decisions) and the paper's first-order low-pass filter."""
+
+    rate_hz: float = Field(20.0, gt=0)
+    position_noise_m: float = Field(0.002, ge=0)
+    heading_noise_rad: float = Field(0.001, ge=0)
+    drift_mps: float = Field(0.0002, ge=0, description="random-walk drift speed of the SLAM frame")
+    lowpass_tau_s: float = Field(0.05, gt=0)
+
+
+class VehicleParams(_Group):
+    """The controllers' nominal description of the machine (not from the paper: the robot's data sheet).
+
+    The actuator converts body (v, omega) to side speeds with ``track_m`` (BRIEF section 6); the simulated
+    robot's true kinematics add an ICR expansion the controllers do not know.
+    """
+
+    track_m: float = Field(1.80, gt=0)
+    wheel_radius_m: float = Field(0.60, gt=0)
+
+
+class Params(_Group):
+    """Every parameter group; one instance is one profile."""
+
+    name: str = "paper"
+    vehicle: VehicleParams = VehicleParams()
+    planner: PlannerParams = PlannerParams()
+    reward: RewardWeights = RewardWeights()
+    dnn: DnnParams = DnnParams()
+    rac: RacParams = RacParams()
+    supervisor: SupervisorParams = SupervisorParams()
+    collection: CollectionParams = CollectionParams()
+    localization: LocalizationParams = LocalizationParams()
+
+
+def profile_path(profile: str) -> Path:
+    """The file of a named profile, or ``profile`` itself when it is a path to a TOML file."""
+    as_path = Path(profile)
+    if as_path.suffix == ".toml":
+        return as_path
+    return PROFILE_DIR / f"{profile}.toml"
+
+
+def load_params(profile: str = "paper") -> Params:
+    """Load a profile (a name under ``shared/profiles`` or a TOML path) over the paper's defaults."""
+    path = profile_path(profile)
+    if not path.is_file():
+        known = ", ".join(sorted(p.stem for p in PROFILE_DIR.glob("*.toml")))
+        raise ParamsError(f"profile {profile!r} not found (known profiles: {known})")
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ParamsError(f"profile {path}: {exc}") from exc
+    data.setdefault("name", path.stem)
+    try:
+        return Params.model_validate(data)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        where = ".".join(str(p) for p in first.get("loc", ()))
+        raise ParamsError(f"profile {path}: {where}: {first.get('msg')}") from exc

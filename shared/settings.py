@@ -1,0 +1,174 @@
+"""Typed settings shared by every process, read from ``GOALREACH_*`` environment variables.
+
+Settings are built once, in a process's ``main``, by :meth:`Settings.from_env`; nothing reads the environment
+at import time. The launcher hands its settings to child processes with :meth:`Settings.to_env`.
+
+| variable | field | default |
+|---|---|---|
+| GOALREACH_ROBOT_ID | robot_id | r1 |
+| GOALREACH_ZENOH_MODE | bus.mode (client, peer, router) | client |
+| GOALREACH_ZENOH_CONNECT | bus.connect (comma-separated endpoints) | tcp/127.0.0.1:7447 |
+| GOALREACH_ZENOH_LISTEN | bus.listen (comma-separated endpoints) | (none) |
+| GOALREACH_ZENOH_CONFIG | bus.config_file (a Zenoh JSON5 file, applied first) | (none) |
+| GOALREACH_ZENOH_CONNECT_TIMEOUT_S | bus.connect_timeout_s | 30 |
+| GOALREACH_ZENOH_MULTICAST | bus.multicast_scouting (true/false) | false |
+| GOALREACH_CLOCK | clock.mode (realtime, lockstep) | realtime |
+| GOALREACH_SPEED | clock.speed (robot seconds per wall second, realtime) | 1.0 |
+| GOALREACH_LOCKSTEP_TIMEOUT_S | clock.lockstep_timeout_s (wall seconds) | 1.0 |
+| GOALREACH_PROFILE | profile (parameter profile name or TOML path) | paper |
+| GOALREACH_SEED | seed (simulation and noise seed) | 0 |
+| GOALREACH_TERRAIN | terrain (simulated robot: asphalt, soft) | asphalt |
+| GOALREACH_LOG_LEVEL | log_level | INFO |
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from shared.keys import check_id
+
+ENV_PREFIX = "GOALREACH_"
+
+
+class SettingsError(ValueError):
+    """A setting that cannot be parsed or is out of range."""
+
+
+class BusSettings(BaseModel):
+    """How a process joins the Zenoh network."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    mode: Literal["client", "peer", "router"] = "client"
+    connect: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
+    listen: list[str] = Field(default_factory=list)
+    config_file: Path | None = None
+    connect_timeout_s: float = Field(default=30.0, gt=0.0, description="give up joining after this long")
+    # Multicast scouting fails in containers and CI and leaks onto real networks: off unless asked for.
+    multicast_scouting: bool = False
+
+
+class ClockSettings(BaseModel):
+    """Robot-time model (BRIEF section 4)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    mode: Literal["realtime", "lockstep"] = "realtime"
+    speed: float = Field(default=1.0, gt=0.0, le=1000.0, description="robot s per wall s in realtime")
+    lockstep_timeout_s: float = Field(
+        default=1.0, gt=0.0, le=60.0, description="wall time a lockstep wait gives a dead peer"
+    )
+
+
+class Settings(BaseModel):
+    """Settings common to every goalreach process."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    robot_id: str = "r1"
+    bus: BusSettings = Field(default_factory=BusSettings)
+    clock: ClockSettings = Field(default_factory=ClockSettings)
+    profile: str = "paper"
+    seed: int = Field(default=0, ge=0)
+    terrain: Literal["asphalt", "soft"] = "asphalt"
+    log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
+
+    @field_validator("robot_id")
+    @classmethod
+    def _robot_id(cls, value: str) -> str:
+        return check_id(value, "robot id")
+
+    @classmethod
+    def from_env(cls, env: Mapping[str, str]) -> Settings:
+        """Build settings from ``GOALREACH_*`` variables of ``env`` (pass ``os.environ``)."""
+
+        def get(name: str) -> str | None:
+            value = env.get(ENV_PREFIX + name)
+            return value if value not in (None, "") else None
+
+        def split(value: str) -> list[str]:
+            return [part.strip() for part in value.split(",") if part.strip()]
+
+        bus: dict[str, object] = {}
+        clock: dict[str, object] = {}
+        top: dict[str, object] = {}
+        if (v := get("ZENOH_MODE")) is not None:
+            bus["mode"] = v
+        if (v := get("ZENOH_CONNECT")) is not None:
+            bus["connect"] = split(v)
+        if (v := get("ZENOH_LISTEN")) is not None:
+            bus["listen"] = split(v)
+        if (v := get("ZENOH_CONFIG")) is not None:
+            bus["config_file"] = v
+        if (v := get("ZENOH_CONNECT_TIMEOUT_S")) is not None:
+            bus["connect_timeout_s"] = v
+        if (v := get("ZENOH_MULTICAST")) is not None:
+            bus["multicast_scouting"] = _parse_bool(v, "GOALREACH_ZENOH_MULTICAST")
+        if (v := get("CLOCK")) is not None:
+            clock["mode"] = v
+        if (v := get("SPEED")) is not None:
+            clock["speed"] = v
+        if (v := get("LOCKSTEP_TIMEOUT_S")) is not None:
+            clock["lockstep_timeout_s"] = v
+        for name, field in (
+            ("ROBOT_ID", "robot_id"),
+            ("PROFILE", "profile"),
+            ("SEED", "seed"),
+            ("TERRAIN", "terrain"),
+            ("LOG_LEVEL", "log_level"),
+        ):
+            if (v := get(name)) is not None:
+                top[field] = v.upper() if field == "log_level" else v
+        try:
+            return cls.model_validate({**top, "bus": bus, "clock": clock})
+        except ValidationError as exc:
+            first = exc.errors()[0]
+            where = ".".join(str(p) for p in first.get("loc", ()))
+            raise SettingsError(f"setting {where}: {first.get('msg')}") from exc
+
+    def to_env(self) -> dict[str, str]:
+        """The ``GOALREACH_*`` variables that rebuild these settings in a child process."""
+        env = {
+            "ROBOT_ID": self.robot_id,
+            "ZENOH_MODE": self.bus.mode,
+            "ZENOH_CONNECT": ",".join(self.bus.connect),
+            "ZENOH_LISTEN": ",".join(self.bus.listen),
+            "ZENOH_MULTICAST": "true" if self.bus.multicast_scouting else "false",
+            "ZENOH_CONNECT_TIMEOUT_S": repr(self.bus.connect_timeout_s),
+            "CLOCK": self.clock.mode,
+            "SPEED": repr(self.clock.speed),
+            "LOCKSTEP_TIMEOUT_S": repr(self.clock.lockstep_timeout_s),
+            "PROFILE": self.profile,
+            "SEED": str(self.seed),
+            "TERRAIN": self.terrain,
+            "LOG_LEVEL": self.log_level,
+        }
+        if self.bus.config_file is not None:
+            env["ZENOH_CONFIG"] = str(self.bus.config_file)
+        return {ENV_PREFIX + k: v for k, v in env.items()}
+
+    def with_updates(self, **changes: object) -> Settings:
+        """A validated copy with top-level fields (or ``bus`` / ``clock`` dicts) replaced."""
+        data = self.model_dump()
+        for name, value in changes.items():
+            if name in ("bus", "clock") and isinstance(value, Mapping):
+                data[name] = {**data[name], **value}
+            else:
+                data[name] = value
+        try:
+            return Settings.model_validate(data)
+        except ValidationError as exc:
+            raise SettingsError(str(exc.errors()[0].get("msg"))) from exc
+
+
+def _parse_bool(value: str, name: str) -> bool:
+    lowered = value.strip().lower()
+    if lowered in ("1", "true", "yes", "on"):
+        return True
+    if lowered in ("0", "false", "no", "off"):
+        return False
+    raise SettingsError(f"{name} must be true or false, got {value!r}")

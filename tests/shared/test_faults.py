@@ -1,0 +1,48 @@
+"""The fault schedule: triggers now, at a robot time, on arrival at a goal; durations; clear."""
+
+from __future__ import annotations
+
+from shared.faults import FaultSchedule
+from shared.messages import POSE_FAULTS, WHEEL_FAULTS, Fault, FaultKind, FaultTrigger
+
+
+def fault(kind: str, fid: str = "f", **kw) -> Fault:
+    return Fault(stamp_s=0.0, fault_id=fid, kind=kind, **kw)
+
+
+def test_schedule_only_accepts_its_kinds() -> None:
+    wheels = FaultSchedule(WHEEL_FAULTS)
+    assert not wheels.add(fault("pose_jump", magnitude=1.0))
+    assert wheels.add(fault("wheel_stuck", wheel=0))
+    assert wheels.add(fault("clear"))
+    poses = FaultSchedule(POSE_FAULTS)
+    assert not poses.add(fault("wheel_stuck", wheel=0))
+
+
+def test_triggers_fire_at_the_right_moment() -> None:
+    s = FaultSchedule(POSE_FAULTS)
+    s.add(fault("pose_jump", "now", magnitude=0.5))
+    s.add(fault("pose_freeze", "time", trigger=FaultTrigger(type="at_time", at_s=2.0)))
+    s.add(fault("pose_noise", "goal", magnitude=0.1, trigger=FaultTrigger(type="at_goal", goal_index=4)))
+    applied, _ = s.update(0.0)
+    assert [a.fault.fault_id for a in applied] == ["now"]
+    assert s.update(1.95)[0] == []
+    assert [a.fault.fault_id for a in s.update(2.0)[0]] == ["time"]
+    s.goal_reached(3)
+    assert s.update(2.5)[0] == []
+    s.goal_reached(4)
+    applied, _ = s.update(2.55)
+    assert [a.fault.fault_id for a in applied] == ["goal"] and applied[0].applied_at_s == 2.55
+
+
+def test_duration_expires_and_clear_removes_everything() -> None:
+    s = FaultSchedule(POSE_FAULTS)
+    s.add(fault("pose_noise", "short", magnitude=0.1, duration_s=1.0))
+    s.add(fault("pose_freeze", "long"))
+    s.update(0.0)
+    assert {a.fault.fault_id for a in s.active} == {"short", "long"}
+    _, cleared = s.update(1.0)
+    assert [c.fault.fault_id for c in cleared] == ["short"]
+    s.add(fault(FaultKind.CLEAR, "c"))
+    _, cleared = s.update(1.1)
+    assert [c.fault.fault_id for c in cleared] == ["long"] and s.active == []
