@@ -168,17 +168,26 @@ class Point(BaseModel):
 
 
 class FailurePolicy(StrEnum):
-    """What the supervisor does when a goal is aborted (Brake on a fault, cancelled)."""
+    """What the supervisor does after it braked during a goal (fault, safety boundary, lost process).
 
-    SAFE_RETURN = "safe_return"  # the paper: latch, return to the safe site
-    SKIP = "skip"  # mark the goal aborted and continue with the next one after an acknowledge
+    Either way the supervisor latches: the mission resumes at the next goal only after an acknowledge.
+    """
+
+    SAFE_RETURN = "safe_return"  # the paper: brake, then return to the safe site and wait there
+    HOLD = "hold"  # brake and wait where the robot stopped
+
+
+class GoalSpec(Point):
+    """One goal of a mission, with an optional failure policy of its own."""
+
+    on_failure: FailurePolicy | None = Field(default=None, description="None: the mission's policy")
 
 
 class MissionGoal(Message):
     """A goal sequence for the supervisor to execute, replacing any mission in progress."""
 
     mission_id: str = Field(min_length=1, max_length=64)
-    goals: list[Point] = Field(min_length=1, max_length=1000)
+    goals: list[GoalSpec] = Field(min_length=1, max_length=1000)
     safe_site: Point = Point(x=0.0, y=0.0)
     goal_tol_m: float = Field(default=0.10, gt=0.0, le=5.0)
     on_failure: FailurePolicy = FailurePolicy.SAFE_RETURN

@@ -1,0 +1,488 @@
+"""The safety supervisor's state machine (paper's section 3.3, table 11), pure: no bus, no clock.
+
+Every T_s of robot time the supervisor gets the latest pose and planner reference and decides the command
+for the actuator:
+
+==============  ==========================================================================================
+mode            command
+==============  ==========================================================================================
+RUN             the planner's reference (v, omega)
+WARNING         the reference scaled down while rho = E / O >= rho_warn (linearly to ``warn_scale_min`` at
+                E = O - eps_s)
+BRAKE           the paper's braking profile: v_{k+1} = sat(v_k - a_v^b T_s, 0, v_k),
+                omega_{k+1} = sign(omega_k) max(0, |omega_k| - a_omega^b T_s), from the last command
+SAFE_RETURN     the planner's reference towards the safe site (latched until an operator acknowledges)
+==============  ==========================================================================================
+
+Transitions (each with a reason code; guards are checked in this order while a mission is active):
+
+| from | to | guard | reason |
+|---|---|---|---|
+| RUN, WARNING, SAFE_RETURN | BRAKE | pose jump > dp_max between frames | pose_jump |
+| RUN, WARNING, SAFE_RETURN | BRAKE | heading jump > dtheta_max | heading_jump |
+| RUN, WARNING, SAFE_RETURN | BRAKE | the pose repeats exactly while moving (frozen) | pose_frozen |
+| RUN, WARNING, SAFE_RETURN | BRAKE | no valid pose for > T_lost | pose_lost |
+| RUN, WARNING, SAFE_RETURN | BRAKE | planner, actuator or localization gone (liveliness) | process_lost |
+| RUN, WARNING, SAFE_RETURN | BRAKE | no reference for > T_lost (stale stream) | reference_stale |
+| RUN, WARNING, SAFE_RETURN | BRAKE | E >= O - eps_s | safety_boundary |
+| RUN | WARNING | rho >= rho_warn | rho_warn |
+| WARNING | RUN | rho < rho_warn | rho_ok |
+| BRAKE | SAFE_RETURN | braked to rest, goal policy safe_return | braked_to_rest |
+| BRAKE | BRAKE (hold) | braked to rest, goal policy hold | holding |
+| SAFE_RETURN | SAFE_RETURN | safe site within d_s (robot at rest) | safe_site_reached |
+| BRAKE, SAFE_RETURN | RUN | operator acknowledge (robot at rest) | acknowledged |
+| RUN, WARNING | BRAKE, then RUN | operator cancel | cancelled |
+
+Brake latches: normal goal-reaching resumes only after an acknowledge, and then at the goal after the one
+that was aborted. Segment geometry follows the paper with the start reset at each goal: the safety circle of a
+segment is centred at the midpoint of segment start and goal with radius O = zeta + half the segment length;
+E is the distance of the measured position from that centre.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from shared.geometry import safety_circle, wrap_pi
+from shared.messages import FailurePolicy, GoalSpec, MissionGoal, Mode, Point
+from shared.params import SupervisorParams
+
+REQUIRED_SERVICES = ("planner", "actuator", "localization")
+
+
+class SupervisorConfigError(ValueError):
+    """Parameters that break the supervisor's guarantees (e.g. the guard band)."""
+
+
+class MissionRejected(ValueError):
+    """A mission or control request the supervisor cannot take in its current state."""
+
+
+def check_guard_band(p: SupervisorParams) -> None:
+    """The paper's condition eps_s > zeta_msr T_s: E cannot cross O between two evaluations."""
+    if not p.eps_s_m > p.zeta_msr_mps * p.T_s:
+        raise SupervisorConfigError(
+            f"guard band eps_s = {p.eps_s_m} m must exceed zeta_msr * T_s = {p.zeta_msr_mps * p.T_s:.4f} m"
+        )
+
+
+@dataclass(frozen=True)
+class PoseSample:
+    x_m: float
+    y_m: float
+    theta_rad: float
+    valid: bool = True
+
+
+@dataclass(frozen=True)
+class RefSample:
+    v_mps: float
+    omega_radps: float
+    valid: bool = True
+    goal_reached: bool = False
+    mission_id: str = ""
+    goal_index: int = -1
+
+
+@dataclass(frozen=True)
+class GoalTarget:
+    """What the planner should pursue (``active`` False: hold still)."""
+
+    active: bool
+    mission_id: str = ""
+    goal_index: int = -1
+    x_m: float = 0.0
+    y_m: float = 0.0
+    goal_tol_m: float = 0.10
+    is_safe_site: bool = False
+
+
+@dataclass(frozen=True)
+class TransitionRecord:
+    stamp_s: float
+    from_mode: Mode
+    to_mode: Mode
+    reason: str
+    detail: str
+    mission_id: str
+    goal_index: int
+
+
+@dataclass(frozen=True)
+class GoalRecord:
+    """A goal that was reached or aborted (the safe site has goal_index -1)."""
+
+    stamp_s: float
+    mission_id: str
+    goal_index: int
+    goal: Point
+    final: Point | None  # None when no pose was ever received
+    error_m: float | None
+    status: str  # reached | aborted
+
+
+@dataclass(frozen=True)
+class Decision:
+    """The outcome of one evaluation."""
+
+    v_mps: float
+    omega_radps: float
+    E_m: float
+    O_m: float
+    mode: Mode
+    transitions: list[TransitionRecord]
+    goals: list[GoalRecord]
+    target_changed: bool
+
+
+@dataclass
+class _Segment:
+    start: tuple[float, float]
+    goal: tuple[float, float]
+    center: tuple[float, float]
+    O_m: float
+
+
+@dataclass
+class Supervisor:
+    """The supervisor core. Feed it with :meth:`load_mission`, :meth:`control` and :meth:`step`."""
+
+    params: SupervisorParams
+    mode: Mode = Mode.RUN
+    reason: str = "idle"
+    latched: bool = False
+    mission: MissionGoal | None = None
+    goal_index: int = -1
+    goals_done: int = 0
+    target: GoalTarget = field(default_factory=lambda: GoalTarget(active=False))
+    segment: _Segment | None = None
+    last_pose: PoseSample | None = None
+    last_valid_s: float | None = None
+    last_ref_s: float | None = None
+    last_cmd: tuple[float, float] = (0.0, 0.0)
+    brake_cmd: tuple[float, float] = (0.0, 0.0)
+    aborted_index: int = -1
+    cancelling: bool = False
+    at_safe_site: bool = False
+    E_m: float = 0.0
+    O_m: float = 1.0
+    _pending: list[TransitionRecord] = field(default_factory=list)
+    _records: list[GoalRecord] = field(default_factory=list)
+    _target_changed: bool = False
+
+    def __post_init__(self) -> None:
+        check_guard_band(self.params)
+        self.O_m = self.params.zeta_m
+
+    # -- operator inputs ---------------------------------------------------------------------------
+
+    def load_mission(self, mission: MissionGoal, now_s: float) -> None:
+        """Start a new goal sequence (replacing one in progress); refused while latched."""
+        if self.latched:
+            raise MissionRejected("the supervisor is latched after a brake: acknowledge first")
+        if self.mode == Mode.BRAKE:
+            raise MissionRejected("the robot is braking: wait until it has stopped")
+        self.mission = mission
+        self.goals_done = 0
+        self.aborted_index = -1
+        self.at_safe_site = False
+        self.cancelling = False
+        self._transition(
+            now_s, self.mode, "mission_loaded", f"{mission.mission_id}: {len(mission.goals)} goals"
+        )
+        self._start_goal(mission.start_index, now_s)
+
+    def control(self, op: str, mission_id: str, now_s: float) -> None:
+        """Operator ``cancel`` or ``acknowledge`` for mission ``mission_id``."""
+        if self.mission is None or mission_id != self.mission.mission_id:
+            raise MissionRejected(f"mission {mission_id!r} is not the supervisor's current mission")
+        if op == "acknowledge":
+            resting = (self.mode == Mode.BRAKE and self.brake_cmd == (0.0, 0.0)) or (
+                self.mode == Mode.SAFE_RETURN and self.at_safe_site
+            )
+            if not self.latched or not resting:
+                raise MissionRejected("nothing to acknowledge: acknowledge a latched, stopped robot")
+            self.latched = False
+            self.at_safe_site = False
+            self._transition(now_s, Mode.RUN, "acknowledged", f"resuming after goal {self.aborted_index}")
+            self._start_goal(self.aborted_index + 1, now_s)
+        elif op == "cancel":
+            if self.mode == Mode.BRAKE and not self.latched:
+                return
+            if self.latched and (self.at_safe_site or self.brake_cmd == (0.0, 0.0)):
+                self.latched = False
+                self._set_target(GoalTarget(active=False))
+                self._transition(now_s, Mode.RUN, "cancelled", "mission cancelled while latched")
+                self.mission = None
+                return
+            self.cancelling = True
+            self._brake(now_s, "cancelled", "operator cancel", latch=False)
+        else:
+            raise MissionRejected(f"unknown mission control {op!r}")
+
+    # -- evaluation --------------------------------------------------------------------------------
+
+    def step(
+        self,
+        now_s: float,
+        pose: PoseSample | None,
+        ref: RefSample | None,
+        missing: frozenset[str] = frozenset(),
+    ) -> Decision:
+        """One evaluation at robot time ``now_s``; ``missing`` lists required services that are gone."""
+        p = self.params
+        fault = self._check_localization(now_s, pose)
+        if ref is not None:
+            self.last_ref_s = now_s
+        elif self.last_ref_s is not None and now_s - self.last_ref_s > p.T_lost_s and fault is None:
+            fault = ("reference_stale", f"no planner reference for {now_s - self.last_ref_s:.2f} s")
+        if fault is None and missing:
+            fault = ("process_lost", "gone: " + ", ".join(sorted(missing)))
+        self._update_geometry()
+        rho = self.E_m / self.O_m
+        active = self.mission is not None and self.target.active
+        # Nothing moves the robot without an active goal, whatever the planner says.
+        has_ref = ref is not None and ref.valid and active
+        v_ref, w_ref = (ref.v_mps, ref.omega_radps) if ref is not None and has_ref else (0.0, 0.0)
+        v, w = 0.0, 0.0
+
+        entered = False
+        if self.mode in (Mode.RUN, Mode.WARNING, Mode.SAFE_RETURN) and active and fault is not None:
+            self._brake(now_s, *fault)
+            entered = True
+        elif self.mode in (Mode.RUN, Mode.WARNING, Mode.SAFE_RETURN) and active and (
+            self.E_m >= self.O_m - p.eps_s_m
+        ):
+            self._brake(now_s, "safety_boundary", f"E = {self.E_m:.3f} m >= O - eps_s = {self.O_m - p.eps_s_m:.3f} m")
+            entered = True
+
+        if self.mode == Mode.BRAKE:
+            v, w = self._brake_profile()
+            # Leave Brake once at rest, at the earliest one evaluation after entering it, and only while no
+            # fault persists (a lost pose or planner would make the return itself unsafe).
+            resting = self.brake_cmd == (0.0, 0.0)
+            if resting and not entered and fault is None and self.reason != "holding":
+                self._after_brake(now_s)
+        elif self.mode in (Mode.RUN, Mode.WARNING):
+            if active and rho >= p.rho_warn and self.mode == Mode.RUN:
+                self._transition(now_s, Mode.WARNING, "rho_warn", f"rho = {rho:.3f}")
+            elif self.mode == Mode.WARNING and (rho < p.rho_warn or not active):
+                self._transition(now_s, Mode.RUN, "rho_ok", f"rho = {rho:.3f}")
+            scale = self._warn_scale(rho) if self.mode == Mode.WARNING else 1.0
+            v, w = scale * v_ref, scale * w_ref
+            if active and ref is not None and self._reached(ref):
+                self._goal_reached(now_s, pose)
+        elif self.mode == Mode.SAFE_RETURN:
+            scale = self._warn_scale(rho) if rho >= p.rho_warn else 1.0
+            v, w = scale * v_ref, scale * w_ref
+            if active and ref is not None and self._reached(ref) and pose is not None:
+                d = math.hypot(pose.x_m - self.target.x_m, pose.y_m - self.target.y_m)
+                if d <= p.d_s_m:
+                    self._safe_site_reached(now_s, pose, d)
+
+        self.last_cmd = (v, w)
+        decision = Decision(
+            v, w, self.E_m, self.O_m, self.mode, self._pending, self._records, self._target_changed
+        )
+        self._pending, self._records, self._target_changed = [], [], False
+        return decision
+
+    def flush(self) -> Decision:
+        """Transitions and goal changes made outside :meth:`step` (mission load, control)."""
+        cmd_v, cmd_w = self.last_cmd
+        decision = Decision(
+            cmd_v, cmd_w, self.E_m, self.O_m, self.mode, self._pending, self._records, self._target_changed
+        )
+        self._pending, self._records, self._target_changed = [], [], False
+        return decision
+
+    # -- internals ---------------------------------------------------------------------------------
+
+    def _check_localization(self, now_s: float, pose: PoseSample | None) -> tuple[str, str] | None:
+        p = self.params
+        fault: tuple[str, str] | None = None
+        if pose is not None and pose.valid:
+            last = self.last_pose
+            if last is not None:
+                jump = math.hypot(pose.x_m - last.x_m, pose.y_m - last.y_m)
+                turn = abs(wrap_pi(pose.theta_rad - last.theta_rad))
+                if jump > p.dp_max_m:
+                    fault = ("pose_jump", f"{jump:.3f} m between frames")
+                elif turn > p.dtheta_max_rad:
+                    fault = ("heading_jump", f"{turn:.3f} rad between frames")
+                elif jump == 0.0 and turn == 0.0 and self._moving():
+                    fault = ("pose_frozen", "the pose repeats exactly while the robot is commanded to move")
+            self.last_pose = pose
+            self.last_valid_s = now_s
+        if self.last_valid_s is None:
+            self.last_valid_s = now_s
+        elif fault is None and now_s - self.last_valid_s > p.T_lost_s:
+            fault = ("pose_lost", f"no valid pose for {now_s - self.last_valid_s:.2f} s")
+        return fault
+
+    def _moving(self) -> bool:
+        # A real estimator can repeat itself on a robot at rest; a repeat while moving is a stuck stream.
+        v, w = self.last_cmd
+        return abs(v) > 0.01 or abs(w) > 0.005
+
+    def _update_geometry(self) -> None:
+        seg, pose = self.segment, self.last_pose
+        if seg is None and pose is not None and self.target.active:
+            self._open_segment((pose.x_m, pose.y_m))
+            seg = self.segment
+        if seg is None or pose is None:
+            self.E_m, self.O_m = 0.0, self.params.zeta_m
+            return
+        self.E_m = math.hypot(pose.x_m - seg.center[0], pose.y_m - seg.center[1])
+        self.O_m = seg.O_m
+
+    def _open_segment(self, start: tuple[float, float]) -> None:
+        goal = (self.target.x_m, self.target.y_m)
+        cx, cy, radius = safety_circle(start[0], start[1], goal[0], goal[1], self.params.zeta_m)
+        self.segment = _Segment(start, goal, (cx, cy), radius)
+
+    def _warn_scale(self, rho: float) -> float:
+        p = self.params
+        rho_stop = (self.O_m - p.eps_s_m) / self.O_m
+        if rho_stop <= p.rho_warn:
+            return p.warn_scale_min
+        frac = (rho - p.rho_warn) / (rho_stop - p.rho_warn)
+        return min(1.0, max(p.warn_scale_min, 1.0 - (1.0 - p.warn_scale_min) * frac))
+
+    def _reached(self, ref: RefSample) -> bool:
+        if self.mission is None or not ref.goal_reached or ref.mission_id != self.mission.mission_id:
+            return False
+        return ref.goal_index == self.target.goal_index
+
+    def _policy(self) -> FailurePolicy:
+        if self.mission is None:
+            return FailurePolicy.SAFE_RETURN
+        if 0 <= self.goal_index < len(self.mission.goals):
+            own = self.mission.goals[self.goal_index].on_failure
+            if own is not None:
+                return own
+        return self.mission.on_failure
+
+    def _brake(self, now_s: float, reason: str, detail: str, latch: bool = True) -> None:
+        if self.mode == Mode.SAFE_RETURN or self.target.is_safe_site:
+            goal_index = -1
+        else:
+            goal_index = self.goal_index
+            self.aborted_index = max(self.aborted_index, self.goal_index)
+            if self.mission is not None and 0 <= goal_index < len(self.mission.goals) and latch:
+                self._record(now_s, goal_index, self.mission.goals[goal_index], "aborted")
+        self.latched = self.latched or latch
+        self.brake_cmd = self.last_cmd
+        self._set_target(GoalTarget(active=False, mission_id=self.mission.mission_id if self.mission else ""))
+        self._transition(now_s, Mode.BRAKE, reason, detail, goal_index=goal_index)
+
+    def _brake_profile(self) -> tuple[float, float]:
+        p = self.params
+        v, w = self.brake_cmd
+        dv, dw = p.a_v_b_mps2 * p.T_s, p.a_omega_b_radps2 * p.T_s
+        # The paper's profile, written for either sign of v (the planner never reverses, but be safe).
+        v = math.copysign(max(0.0, abs(v) - dv), v) if v != 0.0 else 0.0
+        w = math.copysign(max(0.0, abs(w) - dw), w) if w != 0.0 else 0.0
+        self.brake_cmd = (v, w)
+        return v, w
+
+    def _after_brake(self, now_s: float) -> None:
+        if self.cancelling:
+            self.cancelling = False
+            self.mission = None
+            self._set_target(GoalTarget(active=False))
+            self.segment = None
+            self._transition(now_s, Mode.RUN, "cancelled", "braked to rest; mission cancelled")
+            return
+        if self._policy() == FailurePolicy.HOLD or self.mission is None:
+            self._transition(now_s, Mode.BRAKE, "holding", "braked to rest; waiting for acknowledge")
+            return
+        site = self.mission.safe_site
+        self._set_target(
+            GoalTarget(
+                active=True,
+                mission_id=self.mission.mission_id,
+                goal_index=-1,
+                x_m=site.x,
+                y_m=site.y,
+                goal_tol_m=self.params.d_s_m,
+                is_safe_site=True,
+            )
+        )
+        self.segment = None
+        self._update_geometry()
+        self._transition(
+            now_s, Mode.SAFE_RETURN, "braked_to_rest", f"returning to ({site.x:.2f}, {site.y:.2f})"
+        )
+
+    def _safe_site_reached(self, now_s: float, pose: PoseSample, error_m: float) -> None:
+        assert self.mission is not None
+        self.at_safe_site = True
+        self._record(now_s, -1, self.mission.safe_site, "reached", pose)
+        self._set_target(GoalTarget(active=False, mission_id=self.mission.mission_id, is_safe_site=True))
+        self._transition(
+            now_s, Mode.SAFE_RETURN, "safe_site_reached", f"within {error_m:.3f} m; acknowledge to resume"
+        )
+
+    def _goal_reached(self, now_s: float, pose: PoseSample | None) -> None:
+        assert self.mission is not None
+        self._record(now_s, self.goal_index, self.mission.goals[self.goal_index], "reached", pose)
+        self.goals_done += 1
+        self._start_goal(self.goal_index + 1, now_s)
+
+    def _start_goal(self, index: int, now_s: float) -> None:
+        assert self.mission is not None
+        self.segment = None
+        if index >= len(self.mission.goals):
+            self.goal_index = -1
+            self._set_target(GoalTarget(active=False, mission_id=self.mission.mission_id))
+            self._transition(now_s, Mode.RUN, "mission_complete", f"{self.goals_done} goals reached")
+            return
+        self.goal_index = index
+        g = self.mission.goals[index]
+        self._set_target(
+            GoalTarget(
+                active=True,
+                mission_id=self.mission.mission_id,
+                goal_index=index,
+                x_m=g.x,
+                y_m=g.y,
+                goal_tol_m=self.mission.goal_tol_m,
+            )
+        )
+        if self.last_pose is not None:
+            self._open_segment((self.last_pose.x_m, self.last_pose.y_m))
+        self._update_geometry()
+
+    def _set_target(self, target: GoalTarget) -> None:
+        if target != self.target:
+            self.target = target
+            self._target_changed = True
+
+    def _record(
+        self, now_s: float, index: int, goal: Point | GoalSpec, status: str, pose: PoseSample | None = None
+    ) -> None:
+        assert self.mission is not None
+        where = pose or self.last_pose
+        final = Point(x=where.x_m, y=where.y_m) if where is not None else None
+        error = math.hypot(final.x - goal.x, final.y - goal.y) if final is not None else None
+        self._records.append(
+            GoalRecord(now_s, self.mission.mission_id, index, Point(x=goal.x, y=goal.y), final, error, status)
+        )
+
+    def _transition(
+        self, now_s: float, to: Mode, reason: str, detail: str = "", goal_index: int | None = None
+    ) -> None:
+        rec = TransitionRecord(
+            now_s,
+            self.mode,
+            to,
+            reason,
+            detail,
+            self.mission.mission_id if self.mission else "",
+            self.goal_index if goal_index is None else goal_index,
+        )
+        self.mode = to
+        self.reason = reason
+        self._pending.append(rec)
