@@ -83,8 +83,18 @@ class ProcessGroup:
 
     procs: list[tuple[str, subprocess.Popen[bytes]]] = field(default_factory=list)
 
-    def start(self, name: str, argv: Sequence[str], env: Mapping[str, str]) -> subprocess.Popen[bytes]:
-        proc = subprocess.Popen(list(argv), env=dict(env), preexec_fn=_die_with_parent)  # noqa: PLW1509
+    def start(
+        self, name: str, argv: Sequence[str], env: Mapping[str, str], log_path: str | None = None
+    ) -> subprocess.Popen[bytes]:
+        """Start a child; its stdout and stderr go to ``log_path`` when given, else to ours."""
+        out = open(log_path, "ab") if log_path else None  # noqa: SIM115 - the child owns it from here
+        try:
+            proc = subprocess.Popen(
+                list(argv), env=dict(env), preexec_fn=_die_with_parent, stdout=out, stderr=out
+            )
+        finally:
+            if out is not None:
+                out.close()
         self.procs.append((name, proc))
         log.info("started %s (pid %d)", name, proc.pid)
         return proc
@@ -126,19 +136,28 @@ def start_stack(
     services: Sequence[str],
     service_args: Mapping[str, Sequence[str]] | None = None,
     extra_env: Mapping[str, str] | None = None,
+    log_dir: str | None = None,
 ) -> None:
-    """Start a router (unless ``router_listen`` is None) and ``services`` into ``group``."""
+    """Start a router (unless ``router_listen`` is None) and ``services`` into ``group``.
+
+    With ``log_dir`` each process logs to ``<log_dir>/<name>.log`` instead of the terminal.
+    """
     env = {**os.environ, **settings.to_env(), **(extra_env or {})}
+
+    def log_path(name: str) -> str | None:
+        return os.path.join(log_dir, f"{name}.log") if log_dir else None
+
     if router_listen is not None:
         group.start(
             "router",
             service_argv("router", ["--listen", router_listen, "--log-level", settings.log_level]),
             env,
+            log_path("router"),
         )
         host, port = endpoint_host_port(router_listen)
         wait_port(host, port, 15.0)
     for name in services:
-        group.start(name, service_argv(name, (service_args or {}).get(name, ())), env)
+        group.start(name, service_argv(name, (service_args or {}).get(name, ())), env, log_path(name))
 
 
 def up(

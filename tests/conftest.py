@@ -22,7 +22,9 @@ SHARED_HANDBOOK = REPO.parent / "shared"
 
 def settings_for(endpoint: str, **changes: object) -> Settings:
     """Settings that join ``endpoint`` as a client (override with ``bus={...}``, ``clock={...}``, ...)."""
-    base = Settings().with_updates(bus={"connect": [endpoint], "connect_timeout_s": 10.0}, log_level="WARNING")
+    base = Settings().with_updates(
+        bus={"connect": [endpoint], "connect_timeout_s": 10.0}, log_level="WARNING"
+    )
     return base.with_updates(**changes) if changes else base
 
 
@@ -31,7 +33,9 @@ def router() -> Iterator[str]:
     """A real Zenoh router on a free loopback port; yields its endpoint."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     group = ProcessGroup()
-    group.start("router", service_argv("router", ["--listen", endpoint, "--log-level", "WARNING"]), os.environ)
+    group.start(
+        "router", service_argv("router", ["--listen", endpoint, "--log-level", "WARNING"]), os.environ
+    )
     try:
         wait_port(*endpoint_host_port(endpoint), timeout_s=15.0)
         yield endpoint
@@ -47,7 +51,9 @@ def services() -> Iterator[Callable[[str, Settings, Sequence[str]], object]]:
     """Start service processes with given settings; all are stopped at teardown."""
     group = ProcessGroup()
 
-    def start(name: str, settings: Settings, args: Sequence[str] = (), env: dict[str, str] | None = None) -> object:
+    def start(
+        name: str, settings: Settings, args: Sequence[str] = (), env: dict[str, str] | None = None
+    ) -> object:
         return group.start(name, service_argv(name, args), {**os.environ, **settings.to_env(), **(env or {})})
 
     try:

@@ -89,7 +89,9 @@ def test_children_die_even_when_up_is_killed(make_bus) -> None:
 
 
 def test_up_rejects_unknown_services() -> None:
-    out = subprocess.run([*GOALREACH, "up", "--only", "teleporter"], capture_output=True, text=True, timeout=60)
+    out = subprocess.run(
+        [*GOALREACH, "up", "--only", "teleporter"], capture_output=True, text=True, timeout=60
+    )
     assert out.returncode == 2 and "unknown services teleporter" in out.stderr
 
 
@@ -103,9 +105,25 @@ def test_robot_response_cli_prints_the_contract_keys() -> None:
     import json
 
     out = subprocess.run(
-        [*GOALREACH, "robot", "response", "--terrain", "soft", "--command", "0.05", "--seconds", "5", "--json"],
-        capture_output=True, text=True, timeout=120, check=True,
+        [
+            *GOALREACH,
+            "robot",
+            "response",
+            "--terrain",
+            "soft",
+            "--command",
+            "0.05",
+            "--seconds",
+            "5",
+            "--json",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=True,
     )
     d = json.loads(out.stdout)
-    assert {"terrain", "command", "steady_speed_mps", "rise_time_s", "body_v_mps", "body_omega_radps"} <= set(d)
+    assert {"terrain", "command", "steady_speed_mps", "rise_time_s", "body_v_mps", "body_omega_radps"} <= set(
+        d
+    )
     assert d["terrain"] == "soft" and len(d["steady_speed_mps"]) == 4 and d["body_v_mps"] > 0.1

@@ -50,6 +50,33 @@ def ping_rtts(bus: Bus, service: str, count: int, timeout_s: float = 2.0) -> lis
     return rtts
 
 
+def drive_remote(
+    endpoint: str, robot_seconds: float, pings: int = 200, mode: str = "client", robot_id: str = "r1"
+) -> dict[str, Any]:
+    """Join ``endpoint`` as a trivial controller of a robot service already running somewhere on the network:
+    measure raw round trips to it, then drive the lockstep loop for ``robot_seconds``."""
+    with open_session(BusSettings(mode=mode, connect=[endpoint], connect_timeout_s=15.0)) as session:
+        bus = Bus(session, robot_id, "actuator")
+        alive = AliveSet()
+        bus.watch_alive(alive.update)
+        if not alive.wait_for(robot_id, {"robot"}, 20.0):
+            raise RuntimeError("the robot service did not come up")
+        time.sleep(0.5)  # let gossip settle so peers measure their direct links
+        rtt_before = ping_rtts(bus, "robot", pings)
+        result = _run_loop(bus, robot_seconds)
+        rtt_after = ping_rtts(bus, "robot", pings)
+        bus.close()
+    rtts = sorted(rtt_before + rtt_after)
+    rtt_ms = 1e3 * statistics.median(rtts)
+    return {
+        **result,
+        "zenoh_mode": mode,
+        "raw_rtt_ms_median": rtt_ms,
+        "raw_rtt_ms_p90": 1e3 * rtts[int(0.9 * (len(rtts) - 1))],
+        "tick_over_rtt": result["tick_wall_ms_median"] / rtt_ms,
+    }
+
+
 def bench_lockstep(robot_seconds: float = 20.0, pings: int = 2000, mode: str = "client") -> dict[str, Any]:
     """Run the loop for ``robot_seconds`` of robot time; return speeds and the ratio to the raw round trip."""
     port = free_port()
@@ -65,29 +92,9 @@ def bench_lockstep(robot_seconds: float = 20.0, pings: int = 2000, mode: str = "
         group.start("router", service_argv("router", ["--listen", endpoint, "--log-level", "WARNING"]), env)
         wait_port(*endpoint_host_port(endpoint), timeout_s=15.0)
         group.start("robot", service_argv("robot", ["--wait-for", "actuator"]), env)
-        with open_session(BusSettings(mode=mode, connect=[endpoint])) as session:
-            bus = Bus(session, settings.robot_id, "actuator")
-            alive = AliveSet()
-            bus.watch_alive(alive.update)
-            if not alive.wait_for(settings.robot_id, {"robot"}, 20.0):
-                raise RuntimeError("the robot service did not come up")
-            time.sleep(0.5)  # let gossip settle so peers measure their direct links
-            rtt_before = ping_rtts(bus, "robot", pings)
-            result = _run_loop(bus, robot_seconds)
-            rtt_after = ping_rtts(bus, "robot", pings)
-            bus.close()
+        return drive_remote(endpoint, robot_seconds, pings, mode, settings.robot_id)
     finally:
         group.stop()
-    rtts = sorted(rtt_before + rtt_after)
-    rtt_ms = 1e3 * statistics.median(rtts)
-    tick_ms = result["tick_wall_ms_median"]
-    return {
-        **result,
-        "zenoh_mode": mode,
-        "raw_rtt_ms_median": rtt_ms,
-        "raw_rtt_ms_p90": 1e3 * rtts[int(0.9 * (len(rtts) - 1))],
-        "tick_over_rtt": tick_ms / rtt_ms,
-    }
 
 
 def _run_loop(bus: Bus, robot_seconds: float) -> dict[str, Any]:

@@ -33,7 +33,9 @@ def drive(bus, inbox: Inbox, u, until_s: float, timeout_s: float = 30.0) -> list
         pub.put(WheelCmd(stamp_s=item.msg.stamp_s, u=list(u)))
         if item.msg.stamp_s >= until_s:
             return states
-    raise AssertionError(f"robot time did not reach {until_s} s (got {states[-1].stamp_s if states else None})")
+    raise AssertionError(
+        f"robot time did not reach {until_s} s (got {states[-1].stamp_s if states else None})"
+    )
 
 
 def latest_truth(inbox: Inbox) -> Truth | None:
@@ -92,7 +94,9 @@ def run_lockstep_once(router_endpoint: str, services, make_bus, seed: int, robot
     services("robot", settings_for(router_endpoint, clock={"mode": "lockstep"}, seed=seed, robot_id=robot_id))
     bus = make_bus(router_endpoint, "actuator", robot_id=robot_id)
     raw: list[bytes] = []
-    bus.session.declare_subscriber(key(robot_id, Topic.WHEEL_STATE), lambda s: raw.append(s.payload.to_bytes()))
+    bus.session.declare_subscriber(
+        key(robot_id, Topic.WHEEL_STATE), lambda s: raw.append(s.payload.to_bytes())
+    )
     inbox = Inbox()
     bus.subscribe_into(inbox, Topic.WHEEL_STATE)
     alive = AliveSet()

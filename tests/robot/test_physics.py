@@ -74,7 +74,9 @@ def test_acceleration_of_the_heavy_body_stays_physical(terrain: str) -> None:
             robot.step([command] * 4)
             v.append(robot.v)
         accel = np.diff(v) / robot.params.control_dt_s
-        assert np.abs(accel).max() <= mu * GRAVITY_MPS2 * 1.02, f"{terrain} u={command}: {np.abs(accel).max()}"
+        assert np.abs(accel).max() <= mu * GRAVITY_MPS2 * 1.02, (
+            f"{terrain} u={command}: {np.abs(accel).max()}"
+        )
         # and braking by the watchdog from that speed is bounded the same way
         for _ in range(300):
             robot.tick()
@@ -113,7 +115,9 @@ def test_batch_and_scalar_backends_agree() -> None:
             single.step(u[k])
             batch.step(np.stack([u[k], np.zeros(4)]))
         np.testing.assert_allclose(batch.rim_speeds()[0], single.rim_speeds(), rtol=1e-9, atol=1e-12)
-        np.testing.assert_allclose(batch.truth()[0], list(vars(single.truth()).values()), rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(
+            batch.truth()[0], list(vars(single.truth()).values()), rtol=1e-9, atol=1e-12
+        )
 
 
 def test_same_seed_gives_the_same_trajectory_and_noise() -> None:

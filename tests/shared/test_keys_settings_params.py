@@ -9,7 +9,15 @@ import numpy as np
 import pytest
 
 from shared.bus import zenoh_config
-from shared.geometry import body_to_sides, heading_error, safety_circle, sat, sides_to_body, wrap_pi, wrap_pi_array
+from shared.geometry import (
+    body_to_sides,
+    heading_error,
+    safety_circle,
+    sat,
+    sides_to_body,
+    wrap_pi,
+    wrap_pi_array,
+)
 from shared.keys import Topic, alive_key, alive_pattern, key, parse_alive_key, parse_key
 from shared.params import PROFILE_DIR, Params, ParamsError, load_params
 from shared.settings import BusSettings, Settings, SettingsError
@@ -106,7 +114,9 @@ def test_wrap_pi_maps_to_the_half_open_interval() -> None:
     for a in np.linspace(-20, 20, 2001):
         w = wrap_pi(float(a))
         assert -math.pi <= w < math.pi
-        assert math.isclose(math.cos(w), math.cos(a), abs_tol=1e-9) and math.isclose(math.sin(w), math.sin(a), abs_tol=1e-9)
+        assert math.isclose(math.cos(w), math.cos(a), abs_tol=1e-9) and math.isclose(
+            math.sin(w), math.sin(a), abs_tol=1e-9
+        )
     assert wrap_pi(math.pi) == -math.pi
     arr = wrap_pi_array(np.array([math.pi, -math.pi, 3 * math.pi, 0.5]))
     np.testing.assert_allclose(arr, [-math.pi, -math.pi, -math.pi, 0.5])

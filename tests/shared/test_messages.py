@@ -40,14 +40,24 @@ SAMPLES = [
     Pose(stamp_s=0.05, x_m=1.0, y_m=2.0, theta_rad=3.0, valid=False, tracking="LOST", resets=2),
     Reference(stamp_s=0.1, v_mps=0.2, omega_radps=0.01, state_index=12, action_raw=4, action_exec=3),
     Command(stamp_s=0.1, v_mps=0.2, omega_radps=0.0, E_m=1.0, O_m=3.0, mode=Mode.WARNING),
-    MissionGoal(stamp_s=0.0, mission_id="m1", goals=[GoalSpec(x=3, y=3), GoalSpec(x=-3, y=6, on_failure="hold")]),
+    MissionGoal(
+        stamp_s=0.0, mission_id="m1", goals=[GoalSpec(x=3, y=3), GoalSpec(x=-3, y=6, on_failure="hold")]
+    ),
     MissionControl(stamp_s=0.0, mission_id="m1", op="acknowledge"),
     ActiveGoal(stamp_s=0.0, active=True, mission_id="m1", goal_index=0, x_m=3.0, y_m=3.0),
-    SupervisorState(stamp_s=2.0, mode=Mode.BRAKE, reason="pose_jump", rho=0.4, E_m=1.0, O_m=2.5, latched=True),
+    SupervisorState(
+        stamp_s=2.0, mode=Mode.BRAKE, reason="pose_jump", rho=0.4, E_m=1.0, O_m=2.5, latched=True
+    ),
     Transition(stamp_s=2.0, from_mode=Mode.RUN, to_mode=Mode.BRAKE, reason="pose_jump"),
     GoalEvent(stamp_s=9.0, goal_index=0, goal=Point(x=3, y=3), final=Point(x=2.98, y=2.97), error_m=0.036),
     Fault(stamp_s=0.0, fault_id="f1", kind=FaultKind.WHEEL_STUCK, wheel=2),
-    Fault(stamp_s=0.0, fault_id="f2", kind="pose_jump", magnitude=0.5, trigger=FaultTrigger(type="at_goal", goal_index=4)),
+    Fault(
+        stamp_s=0.0,
+        fault_id="f2",
+        kind="pose_jump",
+        magnitude=0.5,
+        trigger=FaultTrigger(type="at_goal", goal_index=4),
+    ),
 ]
 
 
@@ -74,11 +84,19 @@ def test_every_json_topic_has_a_model() -> None:
         (Pose, b'{"stamp_s": 1.0, "x_m": 0, "y_m": 0, "theta_rad": 0, "tracking": "FINE"}', "tracking"),
         (Command, b'{"stamp_s": 1.0, "v_mps": 0, "omega_radps": 0, "E_m": 1, "O_m": 0}', "O_m"),
         (MissionGoal, b'{"stamp_s": 0, "mission_id": "m", "goals": []}', "goals"),
-        (MissionGoal, b'{"stamp_s": 0, "mission_id": "m", "goals": [{"x": 1, "y": 1}], "start_index": 3}', "start"),
+        (
+            MissionGoal,
+            b'{"stamp_s": 0, "mission_id": "m", "goals": [{"x": 1, "y": 1}], "start_index": 3}',
+            "start",
+        ),
         (Fault, b'{"stamp_s": 0, "fault_id": "f", "kind": "wheel_stuck"}', "wheel"),
         (Fault, b'{"stamp_s": 0, "fault_id": "f", "kind": "pose_jump", "wheel": 1}', "wheel"),
         (Fault, b'{"stamp_s": 0, "fault_id": "f", "kind": "meteor"}', "kind"),
-        (Fault, b'{"stamp_s": 0, "fault_id": "f", "kind": "pose_jump", "trigger": {"type": "at_goal"}}', "goal_index"),
+        (
+            Fault,
+            b'{"stamp_s": 0, "fault_id": "f", "kind": "pose_jump", "trigger": {"type": "at_goal"}}',
+            "goal_index",
+        ),
     ],
 )
 def test_malformed_messages_are_rejected_with_a_reason(model, payload: bytes, why: str) -> None:

@@ -21,8 +21,13 @@ T = P.T_s
 
 
 def mission(*goals: tuple[float, float], policy: str = "safe_return", safe=(0.0, 0.0)) -> MissionGoal:
-    return MissionGoal(stamp_s=0.0, mission_id="m1", goals=[GoalSpec(x=x, y=y) for x, y in goals],
-                       safe_site=Point(x=safe[0], y=safe[1]), on_failure=policy)
+    return MissionGoal(
+        stamp_s=0.0,
+        mission_id="m1",
+        goals=[GoalSpec(x=x, y=y) for x, y in goals],
+        safe_site=Point(x=safe[0], y=safe[1]),
+        on_failure=policy,
+    )
 
 
 class Sim:
@@ -40,7 +45,9 @@ class Sim:
         tgt = self.sup.target
         return RefSample(v, w, True, reached, tgt.mission_id, tgt.goal_index)
 
-    def step(self, ref: RefSample | None, pose: PoseSample | None = None, missing: frozenset[str] = frozenset()):
+    def step(
+        self, ref: RefSample | None, pose: PoseSample | None = None, missing: frozenset[str] = frozenset()
+    ):
         pose = pose if pose is not None else PoseSample(self.x, self.y, self.th)
         d = self.sup.step(self.t, pose, ref, missing)
         self.x += d.v_mps * math.cos(self.th) * T
@@ -100,7 +107,7 @@ def test_brake_on_the_safety_boundary_with_the_papers_profile() -> None:
     v0 = sim.cmds[k - 1][0]
     for _ in range(10):
         sim.step(sim.ref(0.25))
-    brake = [c[0] for c in sim.cmds[k:k + 10]]
+    brake = [c[0] for c in sim.cmds[k : k + 10]]
     expected = [max(0.0, v0 - (i + 1) * P.a_v_b_mps2 * T) for i in range(10)]
     assert brake == pytest.approx(expected), "braking must follow v_{k+1} = sat(v_k - a_v^b T_s, 0, v_k)"
 

@@ -1,0 +1,13 @@
+# One image for every goalreach process; compose.yaml picks the service with its command.
+# Build from the repository root: docker build -f deploy/Dockerfile -t goalreach .
+FROM python:3.11-slim
+WORKDIR /app
+COPY pyproject.toml README.md ./
+COPY shared ./shared
+COPY services ./services
+COPY web ./web
+# No training extra: running services never import torch.
+RUN pip install --no-cache-dir .
+ENV GOALREACH_ZENOH_CONNECT=tcp/router:7447
+ENTRYPOINT ["goalreach"]
+CMD ["up"]

@@ -1,0 +1,129 @@
+"""``goalreach experiment run`` and ``goalreach experiment field``: closed-loop runs over the real bus."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+from services.cli import emit, markdown_table
+from shared.messages import FaultKind
+
+FAULT_CHOICES = [k.value for k in FaultKind if k != FaultKind.CLEAR]
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--fault-magnitude", type=float, help="m, rad or s by kind (defaults per kind)")
+    p.add_argument("--fault-duration", type=float, default=0.25, help="robot seconds; 0 = until cleared")
+    p.add_argument("--profile", default="paper")
+    p.add_argument("--max-robot-s", type=float, help="stop after this much robot time")
+    p.add_argument("--out", type=Path, help="folder for logs, plots and result.json")
+    p.add_argument("--json", action="store_true")
+
+
+def register(commands: Any, groups: dict[str, Any]) -> None:
+    p = groups["experiment"].add_parser("run", help="a goal sequence over the real bus, in lockstep")
+    p.add_argument("--terrain", choices=["asphalt", "soft"], default="asphalt")
+    p.add_argument("--goals", required=True, help="'x,y;x,y;...' in metres")
+    p.add_argument("--fault", choices=FAULT_CHOICES, help="fault to inject")
+    p.add_argument(
+        "--fault-goal", type=int, help="inject on arrival at this goal (1-based, as the paper counts)"
+    )
+    _common(p)
+    p.set_defaults(func=_run)
+
+    p = groups["experiment"].add_parser("field", help="the paper's field sequence of table 6 or 7")
+    p.add_argument("--terrain", choices=["asphalt", "soft"], default="asphalt")
+    p.add_argument(
+        "--fault",
+        choices=[*FAULT_CHOICES, "none"],
+        default="pose_jump",
+        help="fault at the paper's goal (5 on asphalt, 6 on soft soil); 'none' for a fault-free run",
+    )
+    _common(p)
+    p.set_defaults(func=_field)
+
+
+def _spec(
+    args: argparse.Namespace, goals: list[tuple[float, float]], fault: str | None, fault_goal: int | None
+) -> Any:
+    from services.experiments.runner import Spec
+
+    return Spec(
+        terrain=args.terrain,
+        goals=goals,
+        seed=args.seed,
+        fault=fault,
+        fault_goal=fault_goal,
+        fault_magnitude=args.fault_magnitude,
+        fault_duration_s=args.fault_duration or None,
+        profile=args.profile,
+        max_robot_s=args.max_robot_s,
+        out_dir=args.out,
+    )
+
+
+def _table(result: dict[str, Any]) -> str:
+    rows = []
+    for i, g in enumerate(result["goals"]):
+        final = f"({g['final'][0]:.3f}, {g['final'][1]:.3f})" if g["final"] else "-"
+        rows.append([i + 1, f"({g['goal'][0]:.2f}, {g['goal'][1]:.2f})", final, g["error_m"], g["status"]])
+    sr = result["safe_return"]
+    if sr:
+        rows.append(
+            [
+                "safe",
+                "(0.00, 0.00)",
+                f"({sr['final'][0]:.3f}, {sr['final'][1]:.3f})",
+                sr["error_m"],
+                "reached",
+            ]
+        )
+    table = markdown_table(["goal", "target", "final (pose frame)", "error (m)", "status"], rows)
+    tail = f"\nRMSE {result['rmse_m']} m (ground truth {result['rmse_truth_m']} m)"
+    tail += f"; robot {result['robot_s']:.1f} s"
+    tail += f" in {result['wall_s']:.1f} s wall ({result['speedup']:.1f}x)" if result["speedup"] else ""
+    if result["fault"]:
+        f = result["fault"]
+        tail += f"\nfault {f['kind']} injected at {f['injected_at_s']} s, detected at {f['detected_at_s']} s"
+        tail += f" ({f['detected_reason']})"
+    return table + tail
+
+
+def _write(result: dict[str, Any]) -> None:
+    (Path(result["out_dir"]) / "result.json").write_text(json.dumps(result, indent=2))
+
+
+def _run(args: argparse.Namespace) -> int:
+    from services.experiments.runner import ExperimentError, run_experiment
+    from services.experiments.sequences import parse_goals
+
+    try:
+        goals = parse_goals(args.goals)
+        if (args.fault is None) != (args.fault_goal is None):
+            raise ValueError("--fault and --fault-goal go together")
+        result = run_experiment(_spec(args, goals, args.fault, args.fault_goal))
+    except (ValueError, ExperimentError) as exc:
+        raise SystemExit(f"goalreach experiment run: {exc}") from exc
+    _write(result)
+    emit(result, args.json, _table(result))
+    return 0
+
+
+def _field(args: argparse.Namespace) -> int:
+    from services.experiments.runner import ExperimentError, field_table, run_experiment
+    from services.experiments.sequences import FIELD
+
+    seq = FIELD[args.terrain]
+    fault = None if args.fault == "none" else args.fault
+    try:
+        result = run_experiment(_spec(args, list(seq.goals), fault, seq.fault_goal if fault else None))
+    except (ValueError, ExperimentError) as exc:
+        raise SystemExit(f"goalreach experiment field: {exc}") from exc
+    result["paper"] = {"finals": [list(p) for p in seq.paper_finals], "rmse_m": seq.paper_rmse_m}
+    result["markdown"] = field_table(result, seq)
+    _write(result)
+    emit(result, args.json, result["markdown"] + "\n\n" + _table(result))
+    return 0
