@@ -254,7 +254,8 @@ class Supervisor:
         elif self.mode in (Mode.RUN, Mode.WARNING, Mode.SAFE_RETURN) and active and (
             self.E_m >= self.O_m - p.eps_s_m
         ):
-            self._brake(now_s, "safety_boundary", f"E = {self.E_m:.3f} m >= O - eps_s = {self.O_m - p.eps_s_m:.3f} m")
+            limit = self.O_m - p.eps_s_m
+            self._brake(now_s, "safety_boundary", f"E = {self.E_m:.3f} m >= O - eps_s = {limit:.3f} m")
             entered = True
 
         if self.mode == Mode.BRAKE:
