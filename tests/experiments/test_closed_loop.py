@@ -1,0 +1,86 @@
+"""The whole stack as separate processes over a real router, in lockstep: goals, a fault, the safe return."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from services.experiments.sequences import parse_goals
+from services.launcher import module_exists
+from shared.params import load_params
+
+pytestmark = pytest.mark.integration
+needs_stack = pytest.mark.skipif(
+    not (module_exists("services.planner.__main__") and module_exists("services.actuator.__main__")),
+    reason="needs the planner and actuator services",
+)
+SUP = load_params("paper").supervisor
+
+
+def experiment(tmp_path, *args: str) -> dict:
+    out = subprocess.run(
+        [sys.executable, "-m", "services.cli", "experiment", "run", "--out", str(tmp_path), *args, "--json"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert out.returncode == 0, out.stderr[-3000:]
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+@needs_stack
+def test_fault_free_mission_reaches_every_goal_without_braking(tmp_path) -> None:
+    r = experiment(tmp_path, "--terrain", "asphalt", "--goals", "2,0;2,2", "--seed", "3")
+    assert [g["status"] for g in r["goals"]] == ["reached", "reached"], r["modes"]
+    assert r["brakes"] == 0 and r["fault"] is None
+    assert all(g["error_m"] <= 0.10 for g in r["goals"])
+    assert r["rmse_m"] is not None and r["robot_s"] > 0 and r["wall_s"] > 0
+    assert (tmp_path / "trajectory.png").exists() and (tmp_path / "tracking.png").exists()
+
+
+@needs_stack
+def test_pose_fault_is_detected_at_once_and_the_robot_returns_to_the_safe_site(tmp_path) -> None:
+    r = experiment(
+        tmp_path,
+        "--terrain",
+        "soft",
+        "--goals",
+        "2,0;2,2;0,2",
+        "--fault",
+        "pose_jump",
+        "--fault-goal",
+        "2",
+        "--seed",
+        "5",
+    )
+    f = r["fault"]
+    assert [g["status"] for g in r["goals"]][:2] == ["reached", "reached"]
+    assert f["injected_at_s"] is not None and f["detected_at_s"] is not None
+    assert f["detection_delay_s"] <= SUP.T_s + 1e-6, "detected within one supervisor period"
+    assert f["detected_reason"] == "pose_jump"
+    sequence = [m["to"] for m in f["modes"]]
+    assert "BRAKE" in sequence and sequence[sequence.index("BRAKE") + 1] == "SAFE_RETURN"
+    assert r["safe_return"] is not None and r["safe_return"]["error_m"] <= SUP.d_s_m
+
+
+@needs_stack
+def test_same_seed_gives_the_same_run(tmp_path) -> None:
+    a = experiment(tmp_path / "a", "--terrain", "asphalt", "--goals", "1.5,1", "--seed", "9")
+    b = experiment(tmp_path / "b", "--terrain", "asphalt", "--goals", "1.5,1", "--seed", "9")
+    assert a["goals"] == b["goals"] and a["robot_s"] == b["robot_s"]
+
+
+def test_bad_goal_lists_are_rejected_clearly() -> None:
+    for text, message in (("", "no goals"), ("1,2;3", "must be 'x,y'"), ("a,b", "non-numeric")):
+        with pytest.raises(ValueError, match=message):
+            parse_goals(text)
+    out = subprocess.run(
+        [sys.executable, "-m", "services.cli", "experiment", "run", "--goals", "1,1", "--fault", "pose_jump"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert out.returncode != 0 and "--fault-goal" in out.stderr
