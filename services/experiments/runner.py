@@ -284,7 +284,9 @@ def summarize(spec: Spec, record: Record, wall_s: float, mission_id: str) -> dic
             "detected_reason": brakes[0].reason if brakes else None,
             "modes": modes,
         }
-    robot_s = record.truths[-1].stamp_s if record.truths else 0.0
+    # Robot time of the mission's end (deterministic in lockstep), else of the last frame seen.
+    ends = [m["t_s"] for m in modes if m["reason"] in END_REASONS]
+    robot_s = ends[0] if ends else (record.truths[-1].stamp_s if record.truths else 0.0)
     brakes_any = [m for m in modes if m["to"] == "BRAKE"]
     return {
         "terrain": spec.terrain,
