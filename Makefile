@@ -34,7 +34,7 @@ unit: venv
 test: venv browser lint typecheck unit
 
 demo: venv
-	$(BIN)/goalreach demo
+	$(BIN)/goalreach demo $(DEMO_ARGS)
 
 clean:
 	rm -rf $(VENV) .mypy_cache .pytest_cache .ruff_cache

@@ -13,9 +13,9 @@ from __future__ import annotations
 
 import json
 import logging
-import queue
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -126,19 +126,41 @@ class Received:
 
 
 class Inbox:
-    """A single FIFO that several subscriptions feed and one worker thread drains."""
+    """A single FIFO that several subscriptions feed and one worker thread drains.
+
+    Built on a deque and a condition rather than ``queue.SimpleQueue``: CPython 3.11's SimpleQueue can turn
+    a nearly expired ``get(timeout)`` into an unbounded wait (a negative remaining timeout means "forever"),
+    which froze a real-time robot loop once. ``Lock.acquire`` under ``Condition.wait`` clamps it correctly.
+    """
 
     def __init__(self) -> None:
-        self._queue: queue.SimpleQueue[Any] = queue.SimpleQueue()
+        self._items: deque[Any] = deque()
+        self._ready = threading.Condition(threading.Lock())
 
     def push(self, item: Any) -> None:
-        self._queue.put(item)
+        with self._ready:
+            self._items.append(item)
+            self._ready.notify()
 
     def get(self, timeout_s: float | None) -> Any | None:
-        try:
-            return self._queue.get(timeout=timeout_s)
-        except queue.Empty:
-            return None
+        """The oldest item, waiting up to ``timeout_s`` (None: forever); None when nothing came."""
+        with self._ready:
+            if not self._items:
+                if timeout_s is None:
+                    while not self._items:
+                        self._ready.wait()
+                else:
+                    deadline = time.monotonic() + timeout_s
+                    while not self._items:
+                        left = deadline - time.monotonic()
+                        if left <= 0.0:
+                            return None
+                        self._ready.wait(left)
+            return self._items.popleft()
+
+    def __len__(self) -> int:
+        with self._ready:
+            return len(self._items)
 
 
 class Bus:

@@ -31,7 +31,7 @@ class FaultSchedule:
     kinds: frozenset[FaultKind]
     pending: list[Fault] = field(default_factory=list)
     active: list[ActiveFault] = field(default_factory=list)
-    goals_reached: set[int] = field(default_factory=set)
+    goals_reached: set[tuple[str, int]] = field(default_factory=set)
 
     def accepts(self, fault: Fault) -> bool:
         return fault.kind in self.kinds or fault.kind == FaultKind.CLEAR
@@ -40,13 +40,27 @@ class FaultSchedule:
         """Queue a fault; False when this service does not handle its kind."""
         if not self.accepts(fault):
             return False
+        if fault.trigger.type == "at_goal" and not fault.mission_id:
+            # Goals reached before this fault was armed must not fire it.
+            self.goals_reached.clear()
         self.pending.append(fault)
         return True
 
-    def goal_reached(self, goal_index: int) -> None:
-        """Record a goal event (``at_goal`` triggers fire on the next :meth:`update`)."""
+    def goal_reached(self, goal_index: int, mission_id: str = "") -> None:
+        """Record goal ``goal_index`` of ``mission_id`` as reached; ``at_goal`` fires on the next update.
+
+        Only reached goals count (not aborted ones, not the safe site). A fault with a ``mission_id`` fires
+        only for that mission's goals; one without fires on the first mission that reaches the goal after it
+        was armed.
+        """
         if goal_index >= 0:
-            self.goals_reached.add(goal_index)
+            self.goals_reached.add((mission_id, goal_index))
+
+    def _goal_due(self, fault: Fault) -> bool:
+        index = fault.trigger.goal_index
+        if fault.mission_id:
+            return (fault.mission_id, index) in self.goals_reached
+        return any(i == index for _, i in self.goals_reached)
 
     def update(self, now_s: float) -> tuple[list[ActiveFault], list[ActiveFault]]:
         """Fire due triggers and expire finished faults; return (newly applied, newly cleared)."""
@@ -58,7 +72,7 @@ class FaultSchedule:
             due = (
                 trig.type == "now"
                 or (trig.type == "at_time" and trig.at_s is not None and now_s >= trig.at_s - 1e-9)
-                or (trig.type == "at_goal" and trig.goal_index in self.goals_reached)
+                or (trig.type == "at_goal" and self._goal_due(fault))
             )
             if not due:
                 still.append(fault)

@@ -232,6 +232,8 @@ class SupervisorState(Message):
     goal_index: int = Field(default=-1, ge=-1, description="index of the active goal, -1 if none")
     goals_done: int = Field(default=0, ge=0)
     active_goal: ActiveGoal | None = None
+    circle_x_m: float = Field(default=0.0, description="safety-circle centre of the current segment, m")
+    circle_y_m: float = 0.0
 
 
 class Transition(Message):
@@ -315,6 +317,7 @@ class Fault(Message):
 
     fault_id: str = Field(min_length=1, max_length=64)
     kind: FaultKind
+    mission_id: str = Field(default="", max_length=64, description="at_goal counts this mission's goals only")
     wheel: WheelIndex | None = None
     magnitude: float | None = Field(default=None, ge=0.0, description="m, rad or s by kind")
     duration_s: float | None = Field(default=None, gt=0.0, description="robot time; None = until cleared")

@@ -43,6 +43,8 @@ from shared.settings import Settings
 log = logging.getLogger(__name__)
 STACK = ("robot", "localization", "planner", "actuator", "supervisor")
 END_REASONS = {"mission_complete", "safe_site_reached", "holding"}
+# With a fault armed, a completed mission is watched this long (robot time) for the fault's brake.
+FAULT_WATCH_S = 10.0
 
 
 class ExperimentError(RuntimeError):
@@ -79,6 +81,8 @@ class Record:
     references: list[Reference] = field(default_factory=list)
     done: threading.Event = field(default_factory=threading.Event)
     lock: threading.Lock = field(default_factory=threading.Lock)
+    expect_fault: bool = False
+    completed_at_s: float | None = None
 
     def on_message(self, item: Received) -> None:
         msg = item.msg
@@ -87,7 +91,10 @@ class Record:
                 self.goal_events.append(msg)
             elif isinstance(msg, Transition):
                 self.transitions.append(msg)
-                if msg.reason in END_REASONS:
+                braked = any(t.to_mode == Mode.BRAKE for t in self.transitions)
+                if msg.reason == "mission_complete" and self.expect_fault and not braked:
+                    self.completed_at_s = msg.stamp_s  # keep watching: the fault may come at the last goal
+                elif msg.reason in END_REASONS:
                     self.done.set()
             elif isinstance(msg, FaultEvent):
                 self.fault_events.append(msg)
@@ -95,6 +102,8 @@ class Record:
                 self.poses.append(msg)
             elif isinstance(msg, Truth):
                 self.truths.append(msg)
+                if self.completed_at_s is not None and msg.stamp_s > self.completed_at_s + FAULT_WATCH_S:
+                    self.done.set()
             elif isinstance(msg, Command):
                 self.commands.append(msg)
             elif isinstance(msg, Reference):
@@ -120,7 +129,7 @@ def run_experiment(spec: Spec) -> dict[str, Any]:
     )
     wait_for = ",".join((*STACK[1:], "mission"))
     group = ProcessGroup()
-    record = Record()
+    record = Record(expect_fault=spec.fault is not None)
     mission_id = f"exp-{spec.terrain}-{spec.seed}"
     max_robot_s = spec.max_robot_s or 120.0 + 60.0 * (len(spec.goals) + 1)
     try:
@@ -286,7 +295,7 @@ def summarize(spec: Spec, record: Record, wall_s: float, mission_id: str) -> dic
         }
     # Robot time of the mission's end (deterministic in lockstep), else of the last frame seen.
     ends = [m["t_s"] for m in modes if m["reason"] in END_REASONS]
-    robot_s = ends[0] if ends else (record.truths[-1].stamp_s if record.truths else 0.0)
+    robot_s = float(ends[0]) if ends else (record.truths[-1].stamp_s if record.truths else 0.0)
     brakes_any = [m for m in modes if m["to"] == "BRAKE"]
     return {
         "terrain": spec.terrain,

@@ -23,7 +23,7 @@ from services.localization.core import PoseStandin
 from shared.bus import Bus, Inbox, Received
 from shared.faults import FaultSchedule
 from shared.keys import Topic
-from shared.messages import POSE_FAULTS, Fault, FaultEvent, GoalEvent, Pose, Truth
+from shared.messages import POSE_FAULTS, Fault, FaultEvent, GoalEvent, GoalStatus, Pose, Truth
 from shared.settings import Settings
 
 log = logging.getLogger(__name__)
@@ -47,8 +47,8 @@ class LocalizationNode:
         elif isinstance(msg, Fault):
             if self.faults.add(msg):
                 self._event(msg, "armed", msg.stamp_s)
-        elif isinstance(msg, GoalEvent):
-            self.faults.goal_reached(msg.goal_index)
+        elif isinstance(msg, GoalEvent) and msg.status == GoalStatus.REACHED and not msg.is_safe_site:
+            self.faults.goal_reached(msg.goal_index, msg.mission_id)
 
     def _event(self, fault: Fault, action: str, stamp_s: float) -> None:
         self._pub_event.put(

@@ -34,6 +34,7 @@ from shared.messages import (
     Fault,
     FaultEvent,
     GoalEvent,
+    GoalStatus,
     Truth,
     WheelCmd,
     WheelState,
@@ -95,8 +96,8 @@ class RobotNode:
         if isinstance(msg, Fault):
             if self.faults.add(msg):
                 self._fault_event(msg, "armed")
-        elif isinstance(msg, GoalEvent):
-            self.faults.goal_reached(msg.goal_index)
+        elif isinstance(msg, GoalEvent) and msg.status == GoalStatus.REACHED and not msg.is_safe_site:
+            self.faults.goal_reached(msg.goal_index, msg.mission_id)
         return False
 
     def _fault_event(self, fault: Fault, action: str) -> None:

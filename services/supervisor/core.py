@@ -27,11 +27,14 @@ Transitions (each with a reason code; guards are checked in this order while a m
 | RUN, WARNING, SAFE_RETURN | BRAKE | E >= O - eps_s | safety_boundary |
 | RUN | WARNING | rho >= rho_warn | rho_warn |
 | WARNING | RUN | rho < rho_warn | rho_ok |
-| BRAKE | SAFE_RETURN | braked to rest, goal policy safe_return | braked_to_rest |
-| BRAKE | BRAKE (hold) | braked to rest, goal policy hold | holding |
+| BRAKE | SAFE_RETURN | at rest, no fault for T_lost, goal policy safe_return | braked_to_rest |
+| BRAKE | BRAKE (hold) | at rest, no fault for T_lost, goal policy hold | holding |
 | SAFE_RETURN | SAFE_RETURN | safe site within d_s (robot at rest) | safe_site_reached |
 | BRAKE, SAFE_RETURN | RUN | operator acknowledge (robot at rest) | acknowledged |
 | RUN, WARNING | BRAKE, then RUN | operator cancel | cancelled |
+
+After the last goal the mission stays loaded: a localization fault then still brakes and sends the robot
+to the safe site (the paper injects its fault on arrival at the last goal); an acknowledge there ends it.
 
 Brake latches: normal goal-reaching resumes only after an acknowledge, and then at the goal after the one
 that was aborted. Segment geometry follows the paper with the start reset at each goal: the safety circle of a
@@ -49,6 +52,7 @@ from shared.messages import FailurePolicy, GoalSpec, MissionGoal, Mode, Point
 from shared.params import SupervisorParams
 
 REQUIRED_SERVICES = ("planner", "actuator", "localization")
+LOCALIZATION_FAULTS = frozenset({"pose_jump", "heading_jump", "pose_frozen", "pose_lost"})
 
 
 class SupervisorConfigError(ValueError):
@@ -165,6 +169,8 @@ class Supervisor:
     aborted_index: int = -1
     cancelling: bool = False
     at_safe_site: bool = False
+    completed: bool = False
+    clean_since_s: float | None = None
     E_m: float = 0.0
     O_m: float = 1.0
     _pending: list[TransitionRecord] = field(default_factory=list)
@@ -206,7 +212,7 @@ class Supervisor:
             self.latched = False
             self.at_safe_site = False
             self._transition(now_s, Mode.RUN, "acknowledged", f"resuming after goal {self.aborted_index}")
-            self._start_goal(self.aborted_index + 1, now_s)
+            self._start_goal(len(self.mission.goals) if self.completed else self.aborted_index + 1, now_s)
         elif op == "cancel":
             if self.mode == Mode.BRAKE and not self.latched:
                 return
@@ -247,12 +253,18 @@ class Supervisor:
         v_ref, w_ref = (ref.v_mps, ref.omega_radps) if ref is not None and has_ref else (0.0, 0.0)
         v, w = 0.0, 0.0
 
+        # A completed mission stays loaded and watched: a localization fault at the last goal still sends the
+        # robot home (the paper injects its fault on arrival at the last goal). Lost processes or stale
+        # streams only matter while there is a goal to pursue.
+        watched = active or (self.completed and fault is not None and fault[0] in LOCALIZATION_FAULTS)
         entered = False
-        if self.mode in (Mode.RUN, Mode.WARNING, Mode.SAFE_RETURN) and active and fault is not None:
+        if self.mode in (Mode.RUN, Mode.WARNING, Mode.SAFE_RETURN) and watched and fault is not None:
             self._brake(now_s, *fault)
             entered = True
-        elif self.mode in (Mode.RUN, Mode.WARNING, Mode.SAFE_RETURN) and active and (
-            self.E_m >= self.O_m - p.eps_s_m
+        elif (
+            self.mode in (Mode.RUN, Mode.WARNING, Mode.SAFE_RETURN)
+            and active
+            and (self.E_m >= self.O_m - p.eps_s_m)
         ):
             limit = self.O_m - p.eps_s_m
             self._brake(now_s, "safety_boundary", f"E = {self.E_m:.3f} m >= O - eps_s = {limit:.3f} m")
@@ -260,10 +272,15 @@ class Supervisor:
 
         if self.mode == Mode.BRAKE:
             v, w = self._brake_profile()
-            # Leave Brake once at rest, at the earliest one evaluation after entering it, and only while no
-            # fault persists (a lost pose or planner would make the return itself unsafe).
-            resting = self.brake_cmd == (0.0, 0.0)
-            if resting and not entered and fault is None and self.reason != "holding":
+            # Leave Brake once the command is at rest and the streams have been clean for T_lost: a glitch
+            # that reverts (a transient jump) is then absorbed here, and a persisting fault (a lost pose or
+            # planner would make the return itself unsafe) keeps the robot braked.
+            if entered or fault is not None:
+                self.clean_since_s = None
+            elif self.brake_cmd == (0.0, 0.0) and self.clean_since_s is None:
+                self.clean_since_s = now_s
+            settled = self.clean_since_s is not None and now_s - self.clean_since_s >= p.T_lost_s - 1e-9
+            if settled and self.reason != "holding":
                 self._after_brake(now_s)
         elif self.mode in (Mode.RUN, Mode.WARNING):
             if active and rho >= p.rho_warn and self.mode == Mode.RUN:
@@ -391,10 +408,10 @@ class Supervisor:
     def _after_brake(self, now_s: float) -> None:
         if self.cancelling:
             self.cancelling = False
+            self._transition(now_s, Mode.RUN, "cancelled", "braked to rest; mission cancelled")
             self.mission = None
             self._set_target(GoalTarget(active=False))
             self.segment = None
-            self._transition(now_s, Mode.RUN, "cancelled", "braked to rest; mission cancelled")
             return
         if self._policy() == FailurePolicy.HOLD or self.mission is None:
             self._transition(now_s, Mode.BRAKE, "holding", "braked to rest; waiting for acknowledge")
@@ -437,6 +454,7 @@ class Supervisor:
         self.segment = None
         if index >= len(self.mission.goals):
             self.goal_index = -1
+            self.completed = True
             self._set_target(GoalTarget(active=False, mission_id=self.mission.mission_id))
             self._transition(now_s, Mode.RUN, "mission_complete", f"{self.goals_done} goals reached")
             return

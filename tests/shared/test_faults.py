@@ -46,3 +46,17 @@ def test_duration_expires_and_clear_removes_everything() -> None:
     s.add(fault(FaultKind.CLEAR, "c"))
     _, cleared = s.update(1.1)
     assert [c.fault.fault_id for c in cleared] == ["long"] and s.active == []
+
+
+def test_goal_triggers_count_only_goals_reached_after_arming_or_of_their_mission() -> None:
+    s = FaultSchedule(POSE_FAULTS)
+    s.goal_reached(1, "old")
+    s.add(fault("pose_jump", "any", magnitude=0.5, trigger=FaultTrigger(type="at_goal", goal_index=1)))
+    assert s.update(0.0)[0] == [], "a goal reached before arming must not fire the fault"
+    s.add(fault("pose_freeze", "scoped", mission_id="m2", trigger=FaultTrigger(type="at_goal", goal_index=1)))
+    s.goal_reached(1, "m1")
+    assert [a.fault.fault_id for a in s.update(0.1)[0]] == ["any"]
+    s.goal_reached(0, "m2")
+    assert s.update(0.2)[0] == []
+    s.goal_reached(1, "m2")
+    assert [a.fault.fault_id for a in s.update(0.3)[0]] == ["scoped"]

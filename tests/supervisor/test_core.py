@@ -259,3 +259,49 @@ def test_bad_operator_requests_are_rejected() -> None:
         sim.sup.control("acknowledge", "m1", sim.t)
     with pytest.raises(MissionRejected, match="unknown"):
         sim.sup.control("reboot", "m1", sim.t)
+
+
+def test_a_pose_fault_at_the_last_goal_still_sends_the_robot_home() -> None:
+    """The paper injects its fault on arrival at the last goal; the completed mission stays watched."""
+    sup = Supervisor(P)
+    sim = Sim(sup)
+    sim.step(None)
+    sup.load_mission(mission((1.0, 0.0)), sim.t)
+    sim.step(sim.ref(0.0, reached=True))
+    assert sim.reasons[-1] == "mission_complete" and not sup.target.active
+    sim.step(None, PoseSample(sim.x, 0.0, 0.0))
+    sim.step(sim.ref(0.0), PoseSample(sim.x + 0.4, 0.0, 0.0))
+    assert sup.mode == Mode.BRAKE and sup.latched and sim.reasons[-1] == "pose_jump"
+    for _ in range(4):  # the glitch lasts a few frames, then the pose jumps back: still braked
+        sim.step(sim.ref(0.0), PoseSample(sim.x + 0.4, 0.0, 0.0))
+    sim.step(sim.ref(0.0))
+    assert sup.mode == Mode.BRAKE
+    for _ in range(round(P.T_lost_s / T) + 1):
+        sim.step(sim.ref(0.0))
+    assert sup.mode == Mode.SAFE_RETURN and sup.target.is_safe_site
+    d = walk_home(sim, 0.0, 0.0)
+    assert sim.reasons[-1] == "safe_site_reached" and d.goals[-1].goal_index == -1
+    sup.control("acknowledge", "m1", sim.t)
+    assert [t.reason for t in sup.flush().transitions] == ["acknowledged", "mission_complete"]
+
+
+def test_lost_processes_after_the_mission_do_not_latch() -> None:
+    sup = Supervisor(P)
+    sim = Sim(sup)
+    sim.step(None)
+    sup.load_mission(mission((1.0, 0.0)), sim.t)
+    sim.step(sim.ref(0.0, reached=True))
+    d = sim.step(None, missing=frozenset({"planner"}))
+    assert d.mode == Mode.RUN and not sup.latched
+
+
+def test_cancel_transition_carries_the_mission_id() -> None:
+    sim = running()
+    sim.step(sim.ref(0.2))
+    sim.sup.control("cancel", "m1", sim.t)
+    for _ in range(100):
+        d = sim.step(sim.ref(0.2))
+        if any(t.reason == "cancelled" and t.to_mode == Mode.RUN for t in d.transitions):
+            assert [t.mission_id for t in d.transitions if t.reason == "cancelled"] == ["m1"]
+            return
+    raise AssertionError("no cancelled transition")

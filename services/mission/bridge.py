@@ -1,0 +1,571 @@
+"""The mission service's bus side: follows the robot's supervisor, persists what happens, publishes requests.
+
+Contract
+--------
+| key | direction | model | what for |
+|---|---|---|---|
+| goalreach/<id>/supervisor | in | SupervisorState | mode badge, mission reconciliation, robot time |
+| goalreach/<id>/transition | in | Transition | the transition log; mission state changes |
+| goalreach/<id>/goal_event | in | GoalEvent | goal results (reached: planner, aborted: supervisor) |
+| goalreach/<id>/fault_event | in | FaultEvent | what became of injected faults |
+| goalreach/<id>/pose | in | Pose | trajectory, safety circle start |
+| goalreach/<id>/reference | in | Reference | planner (v, omega) for the dashboard |
+| goalreach/<id>/command | in | Command | supervisor-gated (v, omega) |
+| goalreach/<id>/telemetry | in | Telemetry | measured (v, omega), wheel speeds, drive commands |
+| goalreach/*/alive/* | liveliness | | robots present and their services |
+| goalreach/<id>/mission_goal | out | MissionGoal | one per mission (re-sent only while unanswered) |
+| goalreach/<id>/mission_control | out | MissionControl | cancel, acknowledge |
+| goalreach/<id>/fault | out | Fault | injected faults |
+| goalreach/<id>/alive/mission | token | | while running |
+
+Zenoh callbacks only push into an :class:`~shared.bus.Inbox`; one worker thread applies the messages (the
+mission state machine of :mod:`services.mission.core`) and writes every change to SQLite before anything
+else can read it. HTTP requests run on other threads and share one lock with the worker, so a request and
+an event never interleave halfway.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+import uuid
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+from datetime import UTC, datetime
+
+from services.mission import errors
+from services.mission.core import (
+    SAFE_SITE_INDEX,
+    GoalRecord,
+    GoalState,
+    MissionRecord,
+    MissionState,
+    apply_goal_event,
+    apply_state,
+    apply_transition,
+    settle,
+)
+from services.mission.db import Database, FaultRow
+from services.mission.schemas import (
+    FaultCreate,
+    MissionCreate,
+    TriggerAfter,
+    TriggerAtGoal,
+    TriggerAtTime,
+)
+from services.mission.settings import MissionSettings
+from shared.bus import AliveSet, Bus, Inbox, Received
+from shared.keys import Topic
+from shared.messages import (
+    POSE_FAULTS,
+    WHEEL_FAULTS,
+    Fault,
+    FaultEvent,
+    FaultKind,
+    FaultTrigger,
+    GoalEvent,
+    MissionControl,
+    Mode,
+    Pose,
+    SupervisorState,
+    Transition,
+)
+
+log = logging.getLogger(__name__)
+
+STACK_SERVICES = ("robot", "localization", "planner", "actuator", "supervisor", "mission")
+# Which stream shows that a service of our robot is not only alive but producing.
+STREAM_OF = {
+    "localization": Topic.POSE,
+    "planner": Topic.REFERENCE,
+    "supervisor": Topic.SUPERVISOR,
+    "actuator": Topic.TELEMETRY,
+}
+PENDING_RESEND_S = 3.0  # wall s without an answer from the supervisor before the MissionGoal is re-sent
+PENDING_SENDS = 3  # sends before a silent supervisor fails the mission
+STATE_FRESH_S = 2.0  # wall s a supervisor state counts as current
+TRAIL_MIN_STEP_M = 0.02
+REACTION_WINDOW_S = 120.0  # robot s after a fault in which supervisor transitions count as its reaction
+
+
+def utc_now() -> str:
+    return datetime.now(UTC).isoformat(timespec="microseconds")
+
+
+@dataclass(frozen=True)
+class Latest:
+    """The latest value of a stream and when (wall, monotonic) it arrived."""
+
+    msg: object
+    wall: float
+
+
+class Bridge:
+    """Bus side of the mission service for one robot (``settings.common.robot_id``)."""
+
+    def __init__(
+        self, bus: Bus, db: Database, settings: MissionSettings, clock: Callable[[], float] = time.monotonic
+    ) -> None:
+        self.bus = bus
+        self.db = db
+        self.settings = settings
+        self.robot_id = settings.common.robot_id
+        self.clock = clock
+        self.alive = AliveSet()
+        self.events_version = 0
+        self._lock = threading.RLock()
+        self._changed = threading.Condition(self._lock)
+        self._inbox = Inbox()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._latest: dict[Topic, Latest] = {}
+        self._trail: deque[tuple[float, float, float]] = deque(maxlen=settings.trail_points)
+        self._missions: dict[str, MissionRecord] = {}
+        self._recent: deque[tuple[int, Transition]] = deque(maxlen=200)
+        self._frame_seq = 0
+        self._pub_goal = bus.publisher(Topic.MISSION_GOAL)
+        self._pub_control = bus.publisher(Topic.MISSION_CONTROL)
+        self._pub_fault = bus.publisher(Topic.FAULT)
+
+    # -- lifetime ----------------------------------------------------------------------------------
+
+    def start(self) -> None:
+        """Load the missions still in progress, subscribe, and start the worker thread."""
+        now = self.clock()
+        for m in self.db.live_missions(self.robot_id):
+            m.published_wall = now
+            self._missions[m.id] = m
+            log.info("resuming mission %s (%s)", m.id, m.state.value)
+        self.bus.subscribe_into(
+            self._inbox,
+            Topic.SUPERVISOR,
+            Topic.TRANSITION,
+            Topic.GOAL_EVENT,
+            Topic.FAULT_EVENT,
+            Topic.POSE,
+            Topic.REFERENCE,
+            Topic.COMMAND,
+            Topic.TELEMETRY,
+        )
+        self.bus.watch_alive(self.alive.update, robot_id="*")
+        self.bus.declare_alive()
+        self._thread = threading.Thread(target=self._run, name="mission-bridge", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+            self._thread = None
+
+    def _run(self) -> None:
+        next_tick = self.clock()
+        while not self._stop.is_set():
+            item = self._inbox.get(0.05)
+            if item is not None:
+                try:
+                    self.handle(item)
+                except Exception:
+                    # One bad message must not end the bridge; the service keeps following the bus.
+                    log.exception("failed to handle %s from %s", item.topic.value, item.robot_id)
+            if self.clock() >= next_tick:
+                next_tick = self.clock() + 0.1
+                self.tick()
+
+    # -- inputs ------------------------------------------------------------------------------------
+
+    def handle(self, item: Received) -> None:
+        """Apply one bus message (the worker thread; tests may call it directly)."""
+        msg = item.msg
+        with self._changed:
+            now = self.clock()
+            if isinstance(msg, Pose):
+                self._on_pose(msg)
+            elif isinstance(msg, SupervisorState):
+                self._on_state(msg, now)
+            elif isinstance(msg, Transition):
+                self._on_transition(msg)
+            elif isinstance(msg, GoalEvent):
+                self._on_goal_event(msg)
+            elif isinstance(msg, FaultEvent):
+                self._on_fault_event(msg)
+            self._latest[item.topic] = Latest(msg, now)
+
+    def _on_pose(self, p: Pose) -> None:
+        if not p.valid:
+            return
+        if self._trail and p.stamp_s < self._trail[-1][0] - 1.0:
+            # Robot time went back: a new robot process, a new trajectory.
+            self._trail.clear()
+        if (
+            not self._trail
+            or math.hypot(p.x_m - self._trail[-1][1], p.y_m - self._trail[-1][2]) >= TRAIL_MIN_STEP_M
+        ):
+            self._trail.append((p.stamp_s, p.x_m, p.y_m))
+
+    def _on_state(self, s: SupervisorState, now: float) -> None:
+        live = self._live()
+        if live is not None:
+            pose = self.pose()
+            xy = (pose.x_m, pose.y_m) if pose is not None else None
+            if apply_state(live, s, now, xy):
+                self._save(live)
+
+    def _on_transition(self, t: Transition) -> None:
+        with self.db.transaction() as conn:
+            row_id = self.db.add_transition(conn, self.robot_id, t, utc_now())
+            live = self._live()
+            for m in self._candidates(t.mission_id):
+                if apply_transition(m, t, current=m is live):
+                    self.db.save_mission(m, conn)
+        self._recent.append((row_id, t))
+        self._bump()
+
+    def _on_goal_event(self, e: GoalEvent) -> None:
+        m = self._missions.get(e.mission_id) or self.db.get_mission(e.mission_id)
+        with self.db.transaction() as conn:
+            self.db.add_goal_event(conn, self.robot_id, e, utc_now())
+            if m is not None and apply_goal_event(m, e):
+                self.db.save_mission(m, conn)
+        self._bump()
+
+    def _on_fault_event(self, e: FaultEvent) -> None:
+        if not self.db.fault_exists(e.fault_id):
+            return  # someone else's fault (an experiment script): not ours to report
+        with self.db.transaction() as conn:
+            self.db.add_fault_event(conn, e.fault_id, e.service, e.action, e.stamp_s, utc_now())
+        self._bump()
+
+    def tick(self) -> None:
+        """Periodic work: settle ended missions; re-send or fail a mission the supervisor never answered."""
+        with self._changed:
+            now = self.clock()
+            pose = self.pose()
+            for ended in [m for m in self._missions.values() if m.terminal and not m.settled]:
+                if ended.ended_wall is None:
+                    ended.ended_wall = now
+                elif settle(ended, now, (pose.x_m, pose.y_m) if pose is not None else None):
+                    self._save(ended)
+            m = self._live()
+            if m is None or m.state != MissionState.PENDING:
+                return
+            if self.clock() - m.published_wall < PENDING_RESEND_S:
+                return
+            s = self._fresh_state()
+            if s is not None and s.mission_id == m.id:
+                return  # the supervisor has it; the next state message moves it on
+            if m.publish_count >= PENDING_SENDS:
+                m.state, m.reason = MissionState.FAILED, "supervisor_no_response"
+                m.detail = f"no answer to {m.publish_count} mission goals"
+                self._save(m)
+                return
+            m.publish_count += 1
+            m.published_wall = self.clock()
+            log.warning("no answer from the supervisor for mission %s: sending it again", m.id)
+            self._pub_goal.put(m.to_mission_goal(self.robot_time_s() or 0.0))
+            self._save(m)
+
+    # -- requests (HTTP threads) -------------------------------------------------------------------
+
+    def create_mission(self, req: MissionCreate) -> MissionRecord:
+        """Store a mission with its faults and hand it to the supervisor, or raise and store nothing."""
+        with self._changed:
+            live = self._live()
+            if live is not None:
+                raise errors.Conflict(
+                    f"mission {live.id} is {live.state.value}: cancel it (or let it finish) first",
+                    errors.MISSION_IN_PROGRESS,
+                )
+            if not self.alive.is_alive(self.robot_id, "supervisor"):
+                raise errors.Unavailable(
+                    f"no supervisor of robot {self.robot_id} on the bus", errors.SUPERVISOR_UNAVAILABLE
+                )
+            s = self._fresh_state()
+            if s is not None and (s.latched or s.mode == Mode.BRAKE):
+                raise errors.Conflict(
+                    f"the supervisor is {'latched' if s.latched else 'braking'} ({s.reason}): "
+                    "acknowledge or cancel first",
+                    errors.SUPERVISOR_LATCHED,
+                )
+            if s is not None and s.active_goal is not None and s.active_goal.active:
+                raise errors.Conflict(
+                    f"the robot is executing mission {s.mission_id!r}, which this service did not create",
+                    errors.ROBOT_BUSY,
+                )
+            mission_id = "m-" + uuid.uuid4().hex[:12]
+            robot_s = self.robot_time_s()
+            m = MissionRecord(
+                id=mission_id,
+                robot_id=self.robot_id,
+                name=req.name,
+                goals=[GoalRecord(i, g.x, g.y, g.on_failure) for i, g in enumerate(req.goals)],
+                safe_site=GoalRecord(SAFE_SITE_INDEX, req.safe_site.x, req.safe_site.y),
+                goal_tol_m=req.goal_tol_m,
+                on_failure=req.on_failure,
+                created_at=utc_now(),
+                created_s=robot_s,
+                published_wall=self.clock(),
+            )
+            faults = [self._fault_for(f, m, ("body", "faults", i), robot_s) for i, f in enumerate(req.faults)]
+            with self.db.transaction() as conn:
+                self.db.save_mission(m, conn)
+                for row, _ in faults:
+                    self.db.add_fault(conn, row)
+                # Published inside the transaction: if the bus refuses, nothing is stored either.
+                self._pub_goal.put(m.to_mission_goal(robot_s or 0.0))
+                for _, msg in faults:
+                    self._pub_fault.put(msg)
+            m.fault_ids = [row.id for row, _ in faults]
+            self._missions[m.id] = m
+            self._bump()
+            log.info("mission %s: %d goals sent to the supervisor", m.id, len(m.goals))
+            return m
+
+    def cancel_mission(self, mission_id: str) -> tuple[MissionRecord, int]:
+        """Ask the supervisor to cancel; returns the mission and a mark for :meth:`wait_transition`."""
+        with self._changed:
+            m = self.mission(mission_id)
+            if m.terminal:
+                raise errors.Conflict(
+                    f"mission {m.id} has ended ({m.state.value})", errors.MISSION_NOT_ACTIVE
+                )
+            mark = self._mark()
+            self._pub_control.put(
+                MissionControl(stamp_s=self.robot_time_s() or 0.0, mission_id=m.id, op="cancel")
+            )
+            if m.state == MissionState.PENDING:
+                m.state, m.reason, m.detail = (
+                    MissionState.CANCELLED,
+                    "cancelled",
+                    "cancelled before it started",
+                )
+                m.ended_s = self.robot_time_s()
+                self._save(m)
+            return m, mark
+
+    def acknowledge(self, mission_id: str | None) -> tuple[MissionRecord, int]:
+        """Ask the supervisor to resume a latched, stopped mission at the goal after the aborted one."""
+        with self._changed:
+            m = self.mission(mission_id) if mission_id else self._live()
+            if m is None:
+                raise errors.Conflict("no mission is in progress", errors.NO_ACTIVE_MISSION)
+            if m.state != MissionState.AWAITING_ACK:
+                raise errors.Conflict(
+                    f"mission {m.id} is {m.state.value}: only a latched, stopped robot can be acknowledged",
+                    errors.NOTHING_TO_ACKNOWLEDGE,
+                )
+            mark = self._mark()
+            self._pub_control.put(
+                MissionControl(stamp_s=self.robot_time_s() or 0.0, mission_id=m.id, op="acknowledge")
+            )
+            return m, mark
+
+    def wait_transition(
+        self, mark: int, mission_id: str, reasons: frozenset[str], timeout_s: float
+    ) -> Transition | None:
+        """The first transition after ``mark`` for the mission (or id-less) with one of ``reasons``."""
+        deadline = self.clock() + timeout_s
+        with self._changed:
+            while True:
+                for row_id, t in self._recent:
+                    if row_id > mark and t.reason in reasons and t.mission_id in (mission_id, ""):
+                        return t
+                left = deadline - self.clock()
+                if left <= 0:
+                    return None
+                self._changed.wait(min(left, 0.1))
+
+    def inject_fault(self, req: FaultCreate) -> FaultRow:
+        """Store and publish one fault, or raise and do neither."""
+        with self._changed:
+            targets = self._fault_targets(req.kind)
+            if not any(self.alive.is_alive(self.robot_id, t) for t in targets):
+                raise errors.Unavailable(
+                    f"{' or '.join(targets)} of robot {self.robot_id} is not on the bus",
+                    errors.FAULT_TARGET_UNAVAILABLE,
+                )
+            mission = self.mission(req.mission_id) if req.mission_id else self._live()
+            row, msg = self._fault_for(req, mission, ("body",), self.robot_time_s())
+            with self.db.transaction() as conn:
+                self.db.add_fault(conn, row)
+                self._pub_fault.put(msg)
+            self._bump()
+            log.info("fault %s (%s) injected: %s", row.id, row.kind, row.bus_trigger)
+            return row
+
+    def _fault_for(
+        self,
+        req: FaultCreate,
+        mission: MissionRecord | None,
+        loc: tuple[str | int, ...],
+        robot_s: float | None,
+    ) -> tuple[FaultRow, Fault]:
+        trig = req.trigger
+        if isinstance(trig, TriggerAtGoal):
+            if mission is None:
+                raise errors.Conflict(
+                    "an at_goal trigger needs a mission in progress", errors.NO_ACTIVE_MISSION
+                )
+            where = (*loc, "trigger", "at_goal_index")
+            if trig.at_goal_index >= len(mission.goals):
+                raise errors.Invalid(
+                    f"at_goal_index {trig.at_goal_index} is out of range: mission {mission.id} has "
+                    f"{len(mission.goals)} goals, indexed from 0",
+                    where,
+                )
+            goal = mission.goals[trig.at_goal_index]
+            if goal.state in (GoalState.REACHED, GoalState.ABORTED) or mission.terminal:
+                raise errors.Invalid(
+                    f"goal {trig.at_goal_index} of mission {mission.id} has already ended "
+                    f"({goal.state.value}, mission {mission.state.value})",
+                    where,
+                )
+            bus_trigger = FaultTrigger(type="at_goal", goal_index=trig.at_goal_index)
+        elif isinstance(trig, TriggerAfter):
+            if robot_s is None:
+                raise errors.Conflict("no robot time seen on the bus yet", errors.ROBOT_TIME_UNKNOWN)
+            bus_trigger = FaultTrigger(type="at_time", at_s=robot_s + trig.after_s)
+        elif isinstance(trig, TriggerAtTime):
+            bus_trigger = FaultTrigger(type="at_time", at_s=trig.at_s)
+        else:
+            bus_trigger = FaultTrigger(type="now")
+        fault_id = "f-" + uuid.uuid4().hex[:12]
+        msg = Fault(
+            stamp_s=robot_s or 0.0,
+            fault_id=fault_id,
+            kind=req.kind,
+            wheel=req.wheel,
+            magnitude=req.magnitude,
+            duration_s=req.duration_s,
+            trigger=bus_trigger,
+        )
+        row = FaultRow(
+            id=fault_id,
+            robot_id=self.robot_id,
+            mission_id=mission.id if mission is not None else None,
+            kind=req.kind.value,
+            wheel=req.wheel,
+            magnitude=req.magnitude,
+            duration_s=req.duration_s,
+            trigger=trig.model_dump(),
+            bus_trigger=bus_trigger.model_dump(exclude_none=True),
+            created_at=utc_now(),
+            created_s=robot_s,
+            transition_mark=self.db.last_transition_id(),
+        )
+        return row, msg
+
+    @staticmethod
+    def _fault_targets(kind: FaultKind) -> tuple[str, ...]:
+        if kind in POSE_FAULTS:
+            return ("localization",)
+        if kind in WHEEL_FAULTS:
+            return ("robot",)
+        return ("localization", "robot")
+
+    # -- reads -------------------------------------------------------------------------------------
+
+    def mission(self, mission_id: str) -> MissionRecord:
+        with self._lock:
+            m = self._missions.get(mission_id) or self.db.get_mission(mission_id)
+        if m is None:
+            raise errors.NotFound(f"no mission {mission_id!r}", errors.MISSION_NOT_FOUND)
+        return m
+
+    def live_mission(self) -> MissionRecord | None:
+        with self._lock:
+            return self._live()
+
+    def latest(self, topic: Topic) -> Latest | None:
+        with self._lock:
+            return self._latest.get(topic)
+
+    def pose(self) -> Pose | None:
+        latest = self._latest.get(Topic.POSE)
+        return latest.msg if latest is not None and isinstance(latest.msg, Pose) else None
+
+    def supervisor_state(self) -> tuple[SupervisorState, float] | None:
+        """The latest supervisor state and its age in wall seconds."""
+        with self._lock:
+            latest = self._latest.get(Topic.SUPERVISOR)
+            if latest is None or not isinstance(latest.msg, SupervisorState):
+                return None
+            return latest.msg, self.clock() - latest.wall
+
+    def safety_circle(self) -> tuple[float, float, float] | None:
+        """Centre (x, y) and radius O of the current segment's safety circle, as the supervisor has it."""
+        with self._lock:
+            latest = self._latest.get(Topic.SUPERVISOR)
+            if latest is None:
+                return None
+            s = latest.msg
+            assert isinstance(s, SupervisorState)
+            if not s.mission_id:
+                return None
+            return s.circle_x_m, s.circle_y_m, s.O_m
+
+    def robot_time_s(self) -> float | None:
+        """Robot time from the latest pose (the robot's clock as seen here), else the supervisor's."""
+        with self._lock:
+            for topic in (Topic.POSE, Topic.SUPERVISOR):
+                latest = self._latest.get(topic)
+                if latest is not None:
+                    stamp: float = getattr(latest.msg, "stamp_s", 0.0)
+                    return stamp
+            return None
+
+    def trail(self) -> list[tuple[float, float, float]]:
+        with self._lock:
+            return list(self._trail)
+
+    def stream_age_s(self, service: str) -> float | None:
+        topic = STREAM_OF.get(service)
+        with self._lock:
+            latest = self._latest.get(topic) if topic is not None else None
+            return self.clock() - latest.wall if latest is not None else None
+
+    def recent_transitions(self, n: int = 10) -> list[tuple[int, Transition]]:
+        with self._lock:
+            return list(self._recent)[-n:]
+
+    def next_frame_seq(self) -> int:
+        with self._lock:
+            self._frame_seq += 1
+            return self._frame_seq
+
+    # -- internals ---------------------------------------------------------------------------------
+
+    def _live(self) -> MissionRecord | None:
+        live = [m for m in self._missions.values() if not m.terminal]
+        return max(live, key=lambda m: m.created_at) if live else None
+
+    def _candidates(self, mission_id: str) -> list[MissionRecord]:
+        if mission_id:
+            m = self._missions.get(mission_id)
+            return [m] if m is not None else []
+        live = self._live()
+        return [live] if live is not None else []
+
+    def _fresh_state(self) -> SupervisorState | None:
+        latest = self._latest.get(Topic.SUPERVISOR)
+        if latest is None or self.clock() - latest.wall > STATE_FRESH_S:
+            return None
+        return latest.msg if isinstance(latest.msg, SupervisorState) else None
+
+    def _mark(self) -> int:
+        return self._recent[-1][0] if self._recent else self.db.last_transition_id()
+
+    def _save(self, m: MissionRecord) -> None:
+        self.db.save_mission(m)
+        self._bump()
+
+    def _bump(self) -> None:
+        self.events_version += 1
+        self._changed.notify_all()
+        # Finished missions stay in memory briefly (late goal events); old ones are read from the DB.
+        if len(self._missions) > 50:
+            for mid in [k for k, v in self._missions.items() if v.terminal][:-10]:
+                del self._missions[mid]

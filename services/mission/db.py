@@ -1,0 +1,565 @@
+"""SQLite persistence of the mission service: missions, goals and results, faults, transitions, events.
+
+One connection shared by the service's threads behind a lock; every write is one transaction, so a
+request is stored whole or not at all. The schema is versioned: :data:`MIGRATIONS` lists the scripts in
+order and :meth:`Database.migrate` applies the ones a file has not seen yet, so an old database file is
+upgraded in place and a restart loses nothing.
+"""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+import threading
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal, cast
+
+from services.mission.core import (
+    SAFE_SITE_INDEX,
+    TERMINAL,
+    GoalRecord,
+    GoalState,
+    MissionRecord,
+    MissionState,
+)
+from shared.messages import FailurePolicy
+
+MIGRATIONS: tuple[str, ...] = (
+    """
+    CREATE TABLE missions (
+        id TEXT PRIMARY KEY,
+        robot_id TEXT NOT NULL,
+        name TEXT NOT NULL DEFAULT '',
+        state TEXT NOT NULL,
+        reason TEXT NOT NULL DEFAULT '',
+        detail TEXT NOT NULL DEFAULT '',
+        goal_tol_m REAL NOT NULL,
+        on_failure TEXT NOT NULL,
+        created_at TEXT NOT NULL,
+        created_s REAL,
+        started_s REAL,
+        ended_s REAL,
+        publish_count INTEGER NOT NULL DEFAULT 1
+    );
+    CREATE INDEX missions_robot_state ON missions (robot_id, state);
+    CREATE TABLE goals (
+        mission_id TEXT NOT NULL REFERENCES missions (id) ON DELETE CASCADE,
+        idx INTEGER NOT NULL,
+        x REAL NOT NULL,
+        y REAL NOT NULL,
+        on_failure TEXT,
+        state TEXT NOT NULL,
+        final_x REAL,
+        final_y REAL,
+        error_m REAL,
+        started_s REAL,
+        ended_s REAL,
+        PRIMARY KEY (mission_id, idx)
+    );
+    CREATE TABLE transitions (
+        id INTEGER PRIMARY KEY AUTOINCREMENT,
+        robot_id TEXT NOT NULL,
+        stamp_s REAL NOT NULL,
+        from_mode TEXT NOT NULL,
+        to_mode TEXT NOT NULL,
+        reason TEXT NOT NULL,
+        detail TEXT NOT NULL,
+        mission_id TEXT NOT NULL,
+        goal_index INTEGER NOT NULL,
+        received_at TEXT NOT NULL
+    );
+    CREATE INDEX transitions_mission ON transitions (mission_id);
+    CREATE TABLE goal_events (
+        id INTEGER PRIMARY KEY AUTOINCREMENT,
+        robot_id TEXT NOT NULL,
+        mission_id TEXT NOT NULL,
+        goal_index INTEGER NOT NULL,
+        is_safe_site INTEGER NOT NULL,
+        status TEXT NOT NULL,
+        final_x REAL NOT NULL,
+        final_y REAL NOT NULL,
+        error_m REAL NOT NULL,
+        stamp_s REAL NOT NULL,
+        received_at TEXT NOT NULL
+    );
+    CREATE TABLE faults (
+        id TEXT PRIMARY KEY,
+        robot_id TEXT NOT NULL,
+        mission_id TEXT,
+        kind TEXT NOT NULL,
+        wheel INTEGER,
+        magnitude REAL,
+        duration_s REAL,
+        trigger TEXT NOT NULL,
+        bus_trigger TEXT NOT NULL,
+        created_at TEXT NOT NULL,
+        created_s REAL,
+        transition_mark INTEGER NOT NULL
+    );
+    CREATE INDEX faults_mission ON faults (mission_id);
+    CREATE TABLE fault_events (
+        id INTEGER PRIMARY KEY AUTOINCREMENT,
+        fault_id TEXT NOT NULL,
+        service TEXT NOT NULL,
+        action TEXT NOT NULL,
+        stamp_s REAL NOT NULL,
+        received_at TEXT NOT NULL
+    );
+    CREATE INDEX fault_events_fault ON fault_events (fault_id);
+    """,
+)
+
+
+class DatabaseError(RuntimeError):
+    """The database file cannot be opened or has a schema newer than this code."""
+
+
+@dataclass(frozen=True)
+class TransitionRow:
+    id: int
+    robot_id: str
+    stamp_s: float
+    from_mode: str
+    to_mode: str
+    reason: str
+    detail: str
+    mission_id: str
+    goal_index: int
+    received_at: str
+
+
+FaultAction = Literal["armed", "applied", "cleared"]
+
+
+@dataclass(frozen=True)
+class FaultEventRow:
+    service: str
+    action: FaultAction
+    stamp_s: float
+    received_at: str
+
+
+@dataclass(frozen=True)
+class FaultRow:
+    id: str
+    robot_id: str
+    mission_id: str | None
+    kind: str
+    wheel: int | None
+    magnitude: float | None
+    duration_s: float | None
+    trigger: dict[str, Any]
+    bus_trigger: dict[str, Any]
+    created_at: str
+    created_s: float | None
+    transition_mark: int
+    events: tuple[FaultEventRow, ...] = ()
+
+
+class Database:
+    """The mission service's SQLite file (``:memory:`` for a throwaway one)."""
+
+    def __init__(self, path: Path | str) -> None:
+        path_str = str(path)
+        if path_str != ":memory:":
+            Path(path_str).parent.mkdir(parents=True, exist_ok=True)
+        try:
+            # Autocommit mode: transactions are opened explicitly by :meth:`transaction`.
+            self._conn = sqlite3.connect(path_str, check_same_thread=False, isolation_level=None)
+        except sqlite3.Error as exc:
+            raise DatabaseError(f"cannot open the database {path_str}: {exc}") from exc
+        self._conn.row_factory = sqlite3.Row
+        self._lock = threading.RLock()
+        self._conn.execute("PRAGMA foreign_keys = ON")
+        if path_str != ":memory:":
+            # WAL: readers never wait for the writer, and a killed process leaves a consistent file.
+            self._conn.execute("PRAGMA journal_mode = WAL")
+            self._conn.execute("PRAGMA synchronous = NORMAL")
+        self.migrate()
+
+    def close(self) -> None:
+        with self._lock:
+            self._conn.close()
+
+    @contextmanager
+    def transaction(self) -> Iterator[sqlite3.Connection]:
+        """One atomic unit of work: committed on success, rolled back on any exception."""
+        with self._lock:
+            self._conn.execute("BEGIN IMMEDIATE")
+            try:
+                yield self._conn
+            except BaseException:
+                self._conn.execute("ROLLBACK")
+                raise
+            self._conn.execute("COMMIT")
+
+    def _query(self, sql: str, params: Sequence[Any] = ()) -> list[sqlite3.Row]:
+        with self._lock:
+            return list(self._conn.execute(sql, params).fetchall())
+
+    # -- schema ------------------------------------------------------------------------------------
+
+    def schema_version(self) -> int:
+        with self._lock:
+            self._conn.execute("CREATE TABLE IF NOT EXISTS schema_version (version INTEGER NOT NULL)")
+            row = self._conn.execute("SELECT MAX(version) FROM schema_version").fetchone()
+            return int(row[0]) if row and row[0] is not None else 0
+
+    def migrate(self) -> None:
+        """Apply the migrations this file has not had yet, each in its own transaction."""
+        current = self.schema_version()
+        if current > len(MIGRATIONS):
+            raise DatabaseError(
+                f"database schema version {current} is newer than this service ({len(MIGRATIONS)})"
+            )
+        for version, script in enumerate(MIGRATIONS[current:], start=current + 1):
+            with self.transaction() as conn:
+                for statement in _statements(script):
+                    conn.execute(statement)
+                conn.execute("INSERT INTO schema_version (version) VALUES (?)", (version,))
+
+    # -- missions ----------------------------------------------------------------------------------
+
+    def save_mission(self, m: MissionRecord, conn: sqlite3.Connection | None = None) -> None:
+        """Insert or update a mission and all its goals (in ``conn``'s transaction, or a new one)."""
+        if conn is None:
+            with self.transaction() as own:
+                self._save_mission(own, m)
+        else:
+            self._save_mission(conn, m)
+
+    def _save_mission(self, conn: sqlite3.Connection, m: MissionRecord) -> None:
+        conn.execute(
+            """
+            INSERT INTO missions (id, robot_id, name, state, reason, detail, goal_tol_m, on_failure,
+                                  created_at, created_s, started_s, ended_s, publish_count)
+            VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)
+            ON CONFLICT (id) DO UPDATE SET
+                state = excluded.state, reason = excluded.reason, detail = excluded.detail,
+                started_s = excluded.started_s, ended_s = excluded.ended_s,
+                publish_count = excluded.publish_count
+            """,
+            (
+                m.id,
+                m.robot_id,
+                m.name,
+                m.state.value,
+                m.reason,
+                m.detail,
+                m.goal_tol_m,
+                m.on_failure.value,
+                m.created_at,
+                m.created_s,
+                m.started_s,
+                m.ended_s,
+                m.publish_count,
+            ),
+        )
+        for g in [*m.goals, m.safe_site]:
+            conn.execute(
+                """
+                INSERT INTO goals (mission_id, idx, x, y, on_failure, state, final_x, final_y, error_m,
+                                   started_s, ended_s)
+                VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)
+                ON CONFLICT (mission_id, idx) DO UPDATE SET
+                    state = excluded.state, final_x = excluded.final_x, final_y = excluded.final_y,
+                    error_m = excluded.error_m, started_s = excluded.started_s, ended_s = excluded.ended_s
+                """,
+                (
+                    m.id,
+                    g.index,
+                    g.x,
+                    g.y,
+                    g.on_failure.value if g.on_failure else None,
+                    g.state.value,
+                    g.final[0] if g.final else None,
+                    g.final[1] if g.final else None,
+                    g.error_m,
+                    g.started_s,
+                    g.ended_s,
+                ),
+            )
+
+    def get_mission(self, mission_id: str) -> MissionRecord | None:
+        rows = self._query("SELECT * FROM missions WHERE id = ?", (mission_id,))
+        if not rows:
+            return None
+        return self._load(rows[0])
+
+    def list_missions(
+        self, robot_id: str | None = None, states: Sequence[str] = (), limit: int = 50, offset: int = 0
+    ) -> tuple[list[MissionRecord], int]:
+        """Missions, newest first, and how many match in all."""
+        where, params = self._mission_filter(robot_id, states)
+        total = self._query(f"SELECT COUNT(*) FROM missions {where}", params)[0][0]
+        rows = self._query(
+            f"SELECT * FROM missions {where} ORDER BY created_at DESC, rowid DESC LIMIT ? OFFSET ?",
+            [*params, limit, offset],
+        )
+        return [self._load(r) for r in rows], int(total)
+
+    def live_missions(self, robot_id: str) -> list[MissionRecord]:
+        """The missions of ``robot_id`` that have not ended (at most one in normal operation)."""
+        live = [s.value for s in MissionState if s not in TERMINAL]
+        return self.list_missions(robot_id, live, limit=100)[0]
+
+    @staticmethod
+    def _mission_filter(robot_id: str | None, states: Sequence[str]) -> tuple[str, list[Any]]:
+        clauses: list[str] = []
+        params: list[Any] = []
+        if robot_id is not None:
+            clauses.append("robot_id = ?")
+            params.append(robot_id)
+        if states:
+            clauses.append(f"state IN ({', '.join('?' * len(states))})")
+            params.extend(states)
+        return ("WHERE " + " AND ".join(clauses)) if clauses else "", params
+
+    def _load(self, row: sqlite3.Row) -> MissionRecord:
+        goal_rows = self._query("SELECT * FROM goals WHERE mission_id = ? ORDER BY idx", (row["id"],))
+        goals = [_goal(r) for r in goal_rows]
+        site = next((g for g in goals if g.index == SAFE_SITE_INDEX), None)
+        if site is None:
+            raise DatabaseError(f"mission {row['id']} has no safe site row")
+        fault_ids = [r[0] for r in self._query("SELECT id FROM faults WHERE mission_id = ?", (row["id"],))]
+        return MissionRecord(
+            id=row["id"],
+            robot_id=row["robot_id"],
+            name=row["name"],
+            goals=[g for g in goals if g.index != SAFE_SITE_INDEX],
+            safe_site=site,
+            goal_tol_m=row["goal_tol_m"],
+            on_failure=FailurePolicy(row["on_failure"]),
+            state=MissionState(row["state"]),
+            reason=row["reason"],
+            detail=row["detail"],
+            created_at=row["created_at"],
+            created_s=row["created_s"],
+            started_s=row["started_s"],
+            ended_s=row["ended_s"],
+            publish_count=row["publish_count"],
+            fault_ids=fault_ids,
+        )
+
+    # -- transitions and goal events ---------------------------------------------------------------
+
+    def add_transition(self, conn: sqlite3.Connection, robot_id: str, t: Any, received_at: str) -> int:
+        cur = conn.execute(
+            """
+            INSERT INTO transitions (robot_id, stamp_s, from_mode, to_mode, reason, detail, mission_id,
+                                     goal_index, received_at)
+            VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)
+            """,
+            (
+                robot_id,
+                t.stamp_s,
+                t.from_mode.value,
+                t.to_mode.value,
+                t.reason,
+                t.detail,
+                t.mission_id,
+                t.goal_index,
+                received_at,
+            ),
+        )
+        return int(cur.lastrowid or 0)
+
+    def last_transition_id(self) -> int:
+        row = self._query("SELECT MAX(id) FROM transitions")[0]
+        return int(row[0]) if row[0] is not None else 0
+
+    def list_transitions(
+        self,
+        robot_id: str | None = None,
+        mission_id: str | None = None,
+        after_id: int = 0,
+        limit: int = 100,
+        newest_first: bool = True,
+    ) -> list[TransitionRow]:
+        clauses: list[str] = ["id > ?"]
+        params: list[Any] = [after_id]
+        if robot_id is not None:
+            clauses.append("robot_id = ?")
+            params.append(robot_id)
+        if mission_id is not None:
+            clauses.append("mission_id = ?")
+            params.append(mission_id)
+        order = "DESC" if newest_first else "ASC"
+        rows = self._query(
+            f"SELECT * FROM transitions WHERE {' AND '.join(clauses)} ORDER BY id {order} LIMIT ?",
+            [*params, limit],
+        )
+        return [_transition(r) for r in rows]
+
+    def count_transitions(self, robot_id: str | None = None, mission_id: str | None = None) -> int:
+        clauses, params = ["1 = 1"], []
+        if robot_id is not None:
+            clauses.append("robot_id = ?")
+            params.append(robot_id)
+        if mission_id is not None:
+            clauses.append("mission_id = ?")
+            params.append(mission_id)
+        return int(
+            self._query(f"SELECT COUNT(*) FROM transitions WHERE {' AND '.join(clauses)}", params)[0][0]
+        )
+
+    def reaction_to(
+        self, fault: FaultRow, applied_s: float, window_s: float, limit: int = 10
+    ) -> list[TransitionRow]:
+        """Supervisor transitions after a fault took effect (robot time), newer than its injection.
+
+        A fault that belongs to a mission only counts that mission's transitions (and the supervisor's
+        id-less ones, such as the end of a cancel), so the next mission's log is not its reaction.
+        """
+        mission_clause = "AND mission_id IN (?, '')" if fault.mission_id else ""
+        params: list[Any] = [fault.transition_mark, fault.robot_id, applied_s - 1e-9, applied_s + window_s]
+        if fault.mission_id:
+            params.append(fault.mission_id)
+        rows = self._query(
+            f"""
+            SELECT * FROM transitions
+            WHERE id > ? AND robot_id = ? AND stamp_s >= ? AND stamp_s <= ?
+              AND reason NOT LIKE '%_rejected' {mission_clause}
+            ORDER BY id ASC LIMIT ?
+            """,
+            [*params, limit],
+        )
+        return [_transition(r) for r in rows]
+
+    def add_goal_event(self, conn: sqlite3.Connection, robot_id: str, e: Any, received_at: str) -> None:
+        conn.execute(
+            """
+            INSERT INTO goal_events (robot_id, mission_id, goal_index, is_safe_site, status, final_x,
+                                     final_y, error_m, stamp_s, received_at)
+            VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)
+            """,
+            (
+                robot_id,
+                e.mission_id,
+                e.goal_index,
+                int(e.is_safe_site),
+                e.status.value,
+                e.final.x,
+                e.final.y,
+                e.error_m,
+                e.stamp_s,
+                received_at,
+            ),
+        )
+
+    # -- faults ------------------------------------------------------------------------------------
+
+    def add_fault(self, conn: sqlite3.Connection, f: FaultRow) -> None:
+        conn.execute(
+            """
+            INSERT INTO faults (id, robot_id, mission_id, kind, wheel, magnitude, duration_s, trigger,
+                                bus_trigger, created_at, created_s, transition_mark)
+            VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)
+            """,
+            (
+                f.id,
+                f.robot_id,
+                f.mission_id,
+                f.kind,
+                f.wheel,
+                f.magnitude,
+                f.duration_s,
+                json.dumps(f.trigger),
+                json.dumps(f.bus_trigger),
+                f.created_at,
+                f.created_s,
+                f.transition_mark,
+            ),
+        )
+
+    def fault_exists(self, fault_id: str) -> bool:
+        return bool(self._query("SELECT 1 FROM faults WHERE id = ?", (fault_id,)))
+
+    def add_fault_event(
+        self, conn: sqlite3.Connection, fault_id: str, service: str, action: str, stamp_s: float, at: str
+    ) -> None:
+        conn.execute(
+            "INSERT INTO fault_events (fault_id, service, action, stamp_s, received_at) "
+            "VALUES (?, ?, ?, ?, ?)",
+            (fault_id, service, action, stamp_s, at),
+        )
+
+    def get_fault(self, fault_id: str) -> FaultRow | None:
+        rows = self._query("SELECT * FROM faults WHERE id = ?", (fault_id,))
+        return self._fault(rows[0]) if rows else None
+
+    def list_faults(
+        self, robot_id: str | None = None, mission_id: str | None = None, limit: int = 50, offset: int = 0
+    ) -> tuple[list[FaultRow], int]:
+        clauses, params = ["1 = 1"], []
+        if robot_id is not None:
+            clauses.append("robot_id = ?")
+            params.append(robot_id)
+        if mission_id is not None:
+            clauses.append("mission_id = ?")
+            params.append(mission_id)
+        where = " AND ".join(clauses)
+        total = int(self._query(f"SELECT COUNT(*) FROM faults WHERE {where}", params)[0][0])
+        rows = self._query(
+            f"SELECT * FROM faults WHERE {where} ORDER BY created_at DESC, rowid DESC LIMIT ? OFFSET ?",
+            [*params, limit, offset],
+        )
+        return [self._fault(r) for r in rows], total
+
+    def _fault(self, row: sqlite3.Row) -> FaultRow:
+        events = tuple(
+            FaultEventRow(r["service"], cast(FaultAction, r["action"]), r["stamp_s"], r["received_at"])
+            for r in self._query("SELECT * FROM fault_events WHERE fault_id = ? ORDER BY id", (row["id"],))
+        )
+        return FaultRow(
+            id=row["id"],
+            robot_id=row["robot_id"],
+            mission_id=row["mission_id"],
+            kind=row["kind"],
+            wheel=row["wheel"],
+            magnitude=row["magnitude"],
+            duration_s=row["duration_s"],
+            trigger=json.loads(row["trigger"]),
+            bus_trigger=json.loads(row["bus_trigger"]),
+            created_at=row["created_at"],
+            created_s=row["created_s"],
+            transition_mark=row["transition_mark"],
+            events=events,
+        )
+
+
+def _statements(script: str) -> list[str]:
+    return [s.strip() for s in script.split(";") if s.strip()]
+
+
+def _goal(r: sqlite3.Row) -> GoalRecord:
+    final = (r["final_x"], r["final_y"]) if r["final_x"] is not None and r["final_y"] is not None else None
+    return GoalRecord(
+        index=r["idx"],
+        x=r["x"],
+        y=r["y"],
+        on_failure=FailurePolicy(r["on_failure"]) if r["on_failure"] else None,
+        state=GoalState(r["state"]),
+        final=final,
+        error_m=r["error_m"],
+        started_s=r["started_s"],
+        ended_s=r["ended_s"],
+    )
+
+
+def _transition(r: sqlite3.Row) -> TransitionRow:
+    return TransitionRow(
+        id=r["id"],
+        robot_id=r["robot_id"],
+        stamp_s=r["stamp_s"],
+        from_mode=r["from_mode"],
+        to_mode=r["to_mode"],
+        reason=r["reason"],
+        detail=r["detail"],
+        mission_id=r["mission_id"],
+        goal_index=r["goal_index"],
+        received_at=r["received_at"],
+    )

@@ -1,0 +1,1 @@
+"""The mission service's API routers, one per resource, all mounted under ``/api/v1``."""

@@ -1,0 +1,42 @@
+"""``/api/v1/health`` (the process answers) and ``/api/v1/ready`` (it can do its job)."""
+
+from __future__ import annotations
+
+import sqlite3
+
+from fastapi import APIRouter, Response, status
+
+from services.mission.bridge import STATE_FRESH_S
+from services.mission.deps import BridgeDep, SettingsDep
+from services.mission.schemas import HealthPublic, ReadyPublic
+
+router = APIRouter(tags=["health"])
+
+
+@router.get("/health", summary="Liveness: the service answers")
+def health(settings: SettingsDep) -> HealthPublic:
+    clock = settings.common.clock
+    return HealthPublic(status="ok", robot_id=settings.common.robot_id, clock=clock.mode, speed=clock.speed)
+
+
+@router.get(
+    "/ready",
+    responses={503: {"model": ReadyPublic, "description": "not ready: see which check failed"}},
+    summary="Readiness: database open, supervisor on the bus and its state fresh",
+)
+def ready(bridge: BridgeDep, response: Response) -> ReadyPublic:
+    try:
+        bridge.db.schema_version()
+        database = True
+    except sqlite3.Error:
+        database = False
+    got = bridge.supervisor_state()
+    checks = {
+        "database": database,
+        "supervisor_alive": bridge.alive.is_alive(bridge.robot_id, "supervisor"),
+        "supervisor_state": got is not None and got[1] <= STATE_FRESH_S,
+    }
+    ok = all(checks.values())
+    if not ok:
+        response.status_code = status.HTTP_503_SERVICE_UNAVAILABLE
+    return ReadyPublic(ready=ok, checks=checks)
