@@ -56,14 +56,54 @@ class PlannerParams(_Group):
     gamma: float = Field(0.95, gt=0, lt=1)
     eps0: float = Field(1.0, ge=0, le=1)
     eps_final: float = Field(1.0e-3, ge=0, le=1)
-    # decision: the paper gives a 1.0 m resolution and +/-25 m bounds but no N_d; distances beyond
-    # d_max fall in the last bin.
-    n_d: int = Field(36, gt=0)
-    d_max_m: float = Field(36.0, gt=0)
-    # decision: the paper names a timeout but not its length.
-    episode_timeout_s: float = Field(200.0, gt=0)
-    # decision: the angular braking bound a_omega^B of the predictive stopping term.
+    # --- decisions (the paper is silent; reasons in services/planner/README.md) ---
+    # Distance bins: the paper gives a 1.0 m grid and +/-25 m bounds but no N_d. Bins are d_fine_res_m wide
+    # below d_fine_m (the robot must judge its stopping distance there), then grid_res_m wide up to d_max_m;
+    # farther distances share the last bin.
+    d_fine_m: float = Field(1.0, gt=0)
+    d_fine_res_m: float = Field(0.1, gt=0)
+    d_max_m: float = Field(20.0, gt=0)
+    # Heading, speed and angular-speed bins: the interior edges of the positive half (mirrored about 0; for
+    # an even count 0 itself is an edge) for e and omega, all interior edges for v. Empty = uniform bins over
+    # the range. The counts stay the paper's n_theta, N_v, N_omega. Heading bins grow geometrically from
+    # 0.02 rad to pi (12 per side) so that the robot can aim within a few centimetres at several metres;
+    # omega bins are [-0.15, -0.08, -0.02, 0.02, 0.08, 0.15] rad/s.
+    e_edges_rad: tuple[float, ...] = (
+        0.02, 0.0317, 0.0502, 0.0796, 0.126, 0.2, 0.317, 0.502, 0.796, 1.26, 1.99,
+    )  # fmt: skip
+    v_edges_mps: tuple[float, ...] = ()
+    omega_edges_radps: tuple[float, ...] = (0.02, 0.08)
+    # The paper names a timeout but not its length.
+    episode_timeout_s: float = Field(150.0, gt=0)
+    # The angular braking bound a_omega^B of the predictive stopping term (the angular-acceleration limit).
     a_omega_brake_radps2: float = Field(0.02, gt=0)
+    # Training starts: goal distance log-uniform in [start_min_dist_m, train_d_max_m].
+    train_d_max_m: float = Field(20.0, gt=0)
+    # Share of training episodes that start at rest (the others start at random reachable v and omega).
+    train_rest_fraction: float = Field(1.0, ge=0, le=1)
+    # Goals lie at least this far inside the workspace bounds (training and evaluation).
+    goal_margin_m: float = Field(1.0, ge=0)
+    # Evaluation goal set: distance uniform in [eval_d_min_m, eval_d_max_m], start at rest.
+    eval_d_min_m: float = Field(2.0, gt=0)
+    eval_d_max_m: float = Field(12.0, gt=0)
+    # Radius of the near-goal window of the oscillation index.
+    near_goal_m: float = Field(1.0, gt=0)
+    # --- ours (off in the paper profile): policy-side governors, like hysteresis and zero-lock ---
+    # Stopping governor: while the heading line passes within goalTol of the goal, the linear acceleration
+    # is the largest grid level (at most the greedy one) whose predicted rest point, braking at a_v_min from
+    # v_{t+1}, stays stop_margin_m short of the goal's foot along the heading.
+    stop_governor: bool = False
+    stop_margin_m: float = Field(0.0, ge=0)
+    # Turn governor: omega_{t+1} turns toward the goal no faster than it can still be braked to zero with
+    # turn_pad_rad of heading error left (the paper's stopping angle r_stop as a constraint), and never turns
+    # away from the goal.
+    turn_governor: bool = False
+    turn_pad_rad: float = Field(0.0, ge=0)
+    # ... and within turn_hold_d_m of the goal, while the heading line passes within turn_hold_lateral_m of
+    # it, it holds the line: omega brakes to zero within the limits (zero-lock stated as a lateral miss,
+    # which stays constant along a straight line, instead of as a heading error, which grows on it).
+    turn_hold_d_m: float = Field(0.0, ge=0)
+    turn_hold_lateral_m: float = Field(0.0, ge=0)
 
 
 class RewardWeights(_Group):
@@ -85,6 +125,9 @@ class RewardWeights(_Group):
     k_omega_stop: float = 1.5
     e_pad_rad: float = 0.01
     k_omega_sign: float = 0.8
+    # decision (ours, 0 = the paper's reward): -k_rest * distance from the goal where the robot comes to rest,
+    # on the step that reaches the goal.
+    k_rest: float = Field(0.0, ge=0)
 
 
 class DnnParams(_Group):
@@ -118,6 +161,12 @@ class RacParams(_Group):
     # decision: the paper only requires chi_hat(0) > 0.
     chi_hat0: float = Field(1.0, gt=0)
     rate_hz: float = Field(100.0, gt=0)
+    # decision: the paper low-pass filters the hydraulic-motor speed measurements (section 4.1) but gives
+    # no time constant; the feedback uses the filtered wheel speed, first order, this time constant.
+    speed_filter_tau_s: float = Field(0.05, ge=0)
+    # decision: the barrier log^2(O/(O-E)) is evaluated with E/O capped at this ratio; at or above it the
+    # term is saturated (about 47.7 at 0.999) and flagged, so E >= O never gives NaN or inf.
+    barrier_ratio_max: float = Field(0.999, gt=0, lt=1)
 
 
 class SupervisorParams(_Group):
@@ -152,6 +201,24 @@ class CollectionParams(_Group):
     asphalt_fraction: float = Field(0.5, ge=0, le=1)
     # decision: the paper low-pass filters every sensor-derived signal but gives no time constant.
     lowpass_tau_s: float = Field(0.05, gt=0)
+    # decision: one robot's contiguous recording (the batch robot drives many at once), s.
+    segment_s: float = Field(50.0, gt=0)
+    # decision: below this filtered rim speed a wheel is at standstill inside the valve overlap, where
+    # any command in the deadband gives v = 0; such samples say nothing about u = f(v) and are dropped.
+    standstill_mps: float = Field(0.01, ge=0)
+    # decision: a wheel that stood still less than this long ago (two drive lags) is still taking its
+    # spool through the overlap; its pairs describe that transient, not the static map, and are dropped.
+    settle_after_standstill_s: float = Field(0.5, ge=0)
+    # decision: spike removal (Hampel identifier on the raw speed): window half-width and threshold in
+    # robust standard deviations (1.4826 MAD).
+    spike_half_window: int = Field(10, gt=0)
+    spike_threshold: float = Field(8.0, gt=0)
+    # decision: the command-to-speed alignment shift is searched in [0, this], s.
+    max_align_s: float = Field(0.6, ge=0)
+    # decision: gains of the per-wheel PI loop that realizes the body sweeps during collection
+    # (command units per m/s, and per m).
+    collect_kp: float = Field(0.5, ge=0)
+    collect_ki: float = Field(2.0, ge=0)
 
 
 class LocalizationParams(_Group):

@@ -1,0 +1,207 @@
+"""The planner service: the frozen greedy Q-policy on the bus (paper section 2, online operation).
+
+Contract
+--------
+| key | direction | model | rate |
+|---|---|---|---|
+| goalreach/<id>/pose | in | Pose | 20 Hz (one reference answers each pose) |
+| goalreach/<id>/active_goal | in | ActiveGoal | on change (from the supervisor) |
+| goalreach/<id>/supervisor | in | SupervisorState | every T_s (its ``active_goal`` is used too) |
+| goalreach/<id>/reference | out | Reference | exactly one per pose, ``stamp_s`` = the pose's stamp |
+| goalreach/<id>/goal_event | out | GoalEvent | once per goal, when reached and the reference is at rest |
+| goalreach/<id>/alive/planner | token | | while running |
+
+Behaviour (the pure part is :class:`~services.planner.policy.PlannerCore`):
+
+* with a valid pose and an active goal, the reference is the policy's (v, omega), integrated by equation 5
+  from the chosen accelerations; d and e come from the measured pose;
+* once d <= goalTol the reference brakes to rest; at rest the planner publishes the goal event (final = the
+  pose, error = its distance to the goal) *before* the reference of the same stamp, which then says
+  ``goal_reached``;
+* an invalid pose or no active goal gives ``valid = false`` and v = omega = 0, while the planner's own
+  (v, omega) brake toward zero within the acceleration limits, so the reference resumes from a speed the
+  robot can have; the same braking runs while the supervisor is in BRAKE;
+* a new (mission_id, goal_index, goal) resets the per-goal state.
+
+Clock: in lockstep the planner answers the pose of stamp t only once it holds a supervisor state with stamp
+>= t - 0.05 s (waiting at most ``lockstep_timeout_s`` wall seconds, and only while the supervisor's token is
+present), so every run acts on the same supervisor decision; in real time it uses the latest one.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+
+from pydantic import ValidationError
+
+from services.planner.policy import Goal, PlannerCore, PlannerOutput
+from shared.bus import AliveSet, Bus, Inbox, Received
+from shared.keys import Topic
+from shared.messages import ActiveGoal, GoalEvent, GoalStatus, Mode, Point, Pose, Reference, SupervisorState
+from shared.settings import Settings
+
+log = logging.getLogger(__name__)
+
+SUPERVISOR_LAG_S = 0.05  # the supervisor state may be one T_s older than the pose it gates
+STAMP_EPS_S = 1e-6
+
+
+@dataclass
+class PlannerNodeStats:
+    poses: int = 0
+    references: int = 0
+    goal_events: int = 0
+    lockstep_waits: int = 0
+    lockstep_timeouts: int = 0
+
+
+class PlannerNode:
+    """Wires a :class:`PlannerCore` to the bus; one worker thread (``run``) drains a single inbox."""
+
+    def __init__(self, bus: Bus, settings: Settings, core: PlannerCore) -> None:
+        self.bus = bus
+        self.settings = settings
+        self.core = core
+        self.lockstep = settings.clock.mode == "lockstep"
+        self.inbox = Inbox()
+        self.alive = AliveSet()
+        self.stats = PlannerNodeStats()
+        self.supervisor: SupervisorState | None = None
+        self._pending: deque[Pose] = deque()
+        self._pub_reference = bus.publisher(Topic.REFERENCE)
+        self._pub_event = bus.publisher(Topic.GOAL_EVENT)
+        bus.subscribe_into(self.inbox, Topic.POSE, Topic.ACTIVE_GOAL, Topic.SUPERVISOR)
+        bus.watch_alive(self._on_alive)
+        bus.declare_alive()
+
+    def _on_alive(self, robot_id: str, service: str, alive: bool) -> None:
+        self.alive.update(robot_id, service, alive)
+        self.inbox.push(None)  # wake a lockstep wait that may now give up
+
+    # -- inputs ------------------------------------------------------------------------------------
+
+    def _set_active_goal(self, msg: ActiveGoal) -> None:
+        goal = (
+            Goal(msg.mission_id, msg.goal_index, msg.x_m, msg.y_m, msg.goal_tol_m, msg.is_safe_site)
+            if msg.active
+            else None
+        )
+        if self.core.set_goal(goal):
+            log.info(
+                "goal %s",
+                f"{msg.mission_id}[{msg.goal_index}] at ({msg.x_m:.2f}, {msg.y_m:.2f})" if goal else "none",
+            )
+
+    def _take(self, item: Received | None) -> None:
+        """Apply a non-pose input now; queue a pose for answering."""
+        if item is None:
+            return
+        msg = item.msg
+        if isinstance(msg, Pose):
+            self._pending.append(msg)
+        elif isinstance(msg, ActiveGoal):
+            self._set_active_goal(msg)
+        elif isinstance(msg, SupervisorState):
+            if self.supervisor is None or msg.stamp_s >= self.supervisor.stamp_s:
+                # Only the newest state may set the goal: a late, older state must not revive an old goal.
+                self.supervisor = msg
+                if msg.active_goal is not None:
+                    self._set_active_goal(msg.active_goal)
+
+    def _supervisor_ready(self, stamp_s: float) -> bool:
+        sup = self.supervisor
+        return sup is not None and sup.stamp_s >= stamp_s - SUPERVISOR_LAG_S - STAMP_EPS_S
+
+    def _await_supervisor(self, stamp_s: float, stop: threading.Event) -> None:
+        """Lockstep: take inputs until the supervisor state for this stamp is in, or give up."""
+        if self._supervisor_ready(stamp_s) or not self.alive.is_alive(self.bus.robot_id, "supervisor"):
+            return
+        self.stats.lockstep_waits += 1
+        deadline = time.monotonic() + self.settings.clock.lockstep_timeout_s
+        while not stop.is_set():
+            if self._supervisor_ready(stamp_s) or not self.alive.is_alive(self.bus.robot_id, "supervisor"):
+                return
+            left = deadline - time.monotonic()
+            if left <= 0:
+                self.stats.lockstep_timeouts += 1
+                log.warning("lockstep: no supervisor state for t = %.2f s after %.1f s; answering anyway",
+                            stamp_s, self.settings.clock.lockstep_timeout_s)  # fmt: skip
+                return
+            self._take(self.inbox.get(left))
+
+    # -- outputs -----------------------------------------------------------------------------------
+
+    def _answer(self, pose: Pose) -> None:
+        self.stats.poses += 1
+        hold = self.supervisor is not None and self.supervisor.mode == Mode.BRAKE
+        valid = pose.valid and all(math.isfinite(v) for v in (pose.x_m, pose.y_m, pose.theta_rad))
+        out: PlannerOutput = self.core.step(pose.x_m, pose.y_m, pose.theta_rad, valid=valid, hold=hold)
+        goal = self.core.goal
+        mission_id = goal.mission_id if goal else ""
+        goal_index = goal.goal_index if goal else -1
+        try:
+            if out.rest_event and goal is not None:
+                self._pub_event.put(
+                    GoalEvent(
+                        stamp_s=pose.stamp_s,
+                        mission_id=mission_id,
+                        goal_index=goal_index,
+                        is_safe_site=goal.is_safe_site,
+                        goal=Point(x=goal.x_m, y=goal.y_m),
+                        final=Point(x=pose.x_m, y=pose.y_m),
+                        error_m=out.final_error_m,
+                        status=GoalStatus.REACHED,
+                    )
+                )
+                self.stats.goal_events += 1
+                log.info(
+                    "goal %s[%d] reached, at rest %.3f m from it", mission_id, goal_index, out.final_error_m
+                )
+            reference = Reference(
+                stamp_s=pose.stamp_s,
+                v_mps=out.v_mps if out.valid else 0.0,
+                omega_radps=out.omega_radps if out.valid else 0.0,
+                valid=out.valid,
+                goal_index=goal_index,
+                mission_id=mission_id,
+                goal_reached=out.goal_reached,
+                d_m=out.d_m,
+                e_rad=out.e_rad,
+                state_index=out.state_index,
+                action_raw=out.action_raw,
+                action_exec=out.action_exec,
+                hysteresis_active=out.hysteresis_active,
+                zero_lock_active=out.zero_lock_active,
+            )
+        except ValidationError as exc:
+            # Out-of-contract numbers (a pose far outside the bounds of Point): answer invalid, never crash.
+            log.warning(
+                "pose at t = %.2f s gave an out-of-contract output (%s); answering invalid", pose.stamp_s, exc
+            )
+            reference = Reference(stamp_s=pose.stamp_s, v_mps=0.0, omega_radps=0.0, valid=False)
+        self._pub_reference.put(reference)
+        self.stats.references += 1
+
+    # -- main loop ---------------------------------------------------------------------------------
+
+    def run(self, stop: threading.Event) -> PlannerNodeStats:
+        while not stop.is_set():
+            self._take(self.inbox.get(0.1))
+            while self._pending and not stop.is_set():
+                pose = self._pending.popleft()
+                if self.lockstep:
+                    self._await_supervisor(pose.stamp_s, stop)
+                else:
+                    # Real time: act on the latest of everything already received.
+                    while (item := self.inbox.get(0.0)) is not None:
+                        if isinstance(item.msg, Pose):
+                            self._pending.append(item.msg)
+                        else:
+                            self._take(item)
+                self._answer(pose)
+        return self.stats
