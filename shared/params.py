@@ -89,9 +89,9 @@ class PlannerParams(_Group):
     # Radius of the near-goal window of the oscillation index.
     near_goal_m: float = Field(1.0, gt=0)
     # --- ours (off in the paper profile): policy-side governors, like hysteresis and zero-lock ---
-    # Stopping governor: while the heading line passes within goalTol of the goal, the linear acceleration
-    # is the largest grid level (at most the greedy one) whose predicted rest point, braking at a_v_min from
-    # v_{t+1}, stays stop_margin_m short of the goal's foot along the heading.
+    # Stopping governor: while the heading line passes within goalTol of the goal, only linear accelerations
+    # whose predicted rest point (braking at a_v_min from v_{t+1}) stays stop_margin_m short of the goal's
+    # foot along the heading are admissible.
     stop_governor: bool = False
     stop_margin_m: float = Field(0.0, ge=0)
     # Turn governor: omega_{t+1} turns toward the goal no faster than it can still be braked to zero with
@@ -99,11 +99,13 @@ class PlannerParams(_Group):
     # away from the goal.
     turn_governor: bool = False
     turn_pad_rad: float = Field(0.0, ge=0)
-    # ... and within turn_hold_d_m of the goal, while the heading line passes within turn_hold_lateral_m of
-    # it, it holds the line: omega brakes to zero within the limits (zero-lock stated as a lateral miss,
-    # which stays constant along a straight line, instead of as a heading error, which grows on it).
-    turn_hold_d_m: float = Field(0.0, ge=0)
-    turn_hold_lateral_m: float = Field(0.0, ge=0)
+    # Final approach (0 = none): the disk of approach_radius_m around the goal is entered on a straight line
+    # only. The stopping governor keeps the rest point outside it while the heading line misses the goal by
+    # more than approach_lateral_m; inside it, while the line passes within approach_lateral_m, the turn
+    # governor holds the line (omega brakes to zero): zero-lock stated as a lateral miss, which stays
+    # constant along a straight line, instead of as a heading error, which grows on it.
+    approach_radius_m: float = Field(0.0, ge=0)
+    approach_lateral_m: float = Field(0.0, ge=0)
 
 
 class RewardWeights(_Group):

@@ -299,6 +299,11 @@ def stop_admissible(d: Any, e: Any, v: Any, p: PlannerParams) -> BoolArray:
     the goal's foot d cos e along the heading. If no level is, only a_v_min is. Braking at the limit keeps
     the condition true from one step to the next (the rest point does not move), so the robot comes to
     rest at the foot less the margin, short of it by at most what one step of coasting would have covered.
+    Final approach (``approach_radius_m`` > 0): while the heading line misses the goal by more than
+    ``approach_lateral_m`` and enters the disk of that radius around the goal, the rest point must also
+    stay short of the disk (with the robot inside it already, that means braking to rest): the robot
+    turns toward the goal before it enters the disk, not inside it.
+
     Elsewhere every level is admissible.
     """
     d = np.atleast_1d(np.asarray(d, dtype=np.float64))
@@ -306,17 +311,33 @@ def stop_admissible(d: Any, e: Any, v: Any, p: PlannerParams) -> BoolArray:
     v = np.atleast_1d(np.asarray(v, dtype=np.float64))
     levels = _levels(p.a_v_min_mps2, p.a_v_max_mps2, p.da_v_mps2)
     along = d * np.cos(e)
-    engaged = (along > 0.0) & (np.abs(d * np.sin(e)) <= p.goal_tol_m)
+    lateral = np.abs(d * np.sin(e))
+    engaged = (along > 0.0) & (lateral <= p.goal_tol_m)
+    budget = np.where(engaged, along - p.stop_margin_m, np.inf)
+    if p.approach_radius_m > 0.0:
+        r = p.approach_radius_m
+        enters = (along > 0.0) & (lateral > p.approach_lateral_m) & (lateral < r)
+        to_disk = along - np.sqrt(np.maximum(r * r - lateral * lateral, 0.0))
+        budget = np.where(enters, np.minimum(budget, to_disk), budget)
+        engaged = engaged | enters
     ok = np.ones((len(d), len(levels)), dtype=bool)
     if not engaged.any():
         return ok
-    budget = along - p.stop_margin_m + 1e-12
+    budget = budget + 1e-12
     dv = -p.a_v_min_mps2 * p.dt_s
     for j, level in enumerate(levels):
         v1 = np.clip(v + level * p.dt_s, p.v_min_mps, p.v_max_mps)
         ok[:, j] = ~engaged | (brake_distance(v1, dv, p.dt_s) <= budget)
     ok[:, 0] |= ~ok.any(axis=1)  # nothing keeps the rest point short: brake as hard as allowed
     return ok
+
+
+def line_hold(d: FloatArray, e: FloatArray, p: PlannerParams) -> BoolArray:
+    """Inside the final-approach disk on a line that passes within ``approach_lateral_m`` of the goal."""
+    lateral = np.abs(d * np.sin(e))
+    return np.asarray(
+        (d <= p.approach_radius_m) & (np.cos(e) > 0.0) & (lateral <= p.approach_lateral_m), dtype=bool
+    )
 
 
 def turn_admissible(d: Any, e: Any, w: Any, p: PlannerParams) -> BoolArray:
@@ -329,8 +350,8 @@ def turn_admissible(d: Any, e: Any, w: Any, p: PlannerParams) -> BoolArray:
     turning away; a turn away is braked at the limit). If no level is, only the one that brakes the turn
     hardest is.
 
-    Line hold: within ``turn_hold_d_m`` of the goal, while the heading line passes within
-    ``turn_hold_lateral_m`` of it (cos e > 0), only the level that brakes omega toward zero is admissible
+    Line hold: within ``approach_radius_m`` of the goal, while the heading line passes within
+    ``approach_lateral_m`` of it (cos e > 0), only the level that brakes omega toward zero is admissible
     (zero-lock's bounded form, stated as a lateral miss, which stays constant along a straight line,
     instead of as a heading error, which grows on it).
     """
@@ -351,7 +372,7 @@ def turn_admissible(d: Any, e: Any, w: Any, p: PlannerParams) -> BoolArray:
     brake_hardest = np.where(s < 0, len(levels) - 1 - brake_hardest, brake_hardest)
     none = ~ok.any(axis=1)
     ok[none, brake_hardest[none]] = True
-    hold = (d <= p.turn_hold_d_m) & (np.cos(e) > 0.0) & (np.abs(d * np.sin(e)) <= p.turn_hold_lateral_m)
+    hold = line_hold(d, e, p)
     if hold.any():
         a_hold = -np.clip(w / p.dt_s, p.a_omega_min_radps2, p.a_omega_max_radps2)
         nearest = np.abs(a_hold[:, None] - levels[None, :]).argmin(axis=1)
@@ -360,14 +381,22 @@ def turn_admissible(d: Any, e: Any, w: Any, p: PlannerParams) -> BoolArray:
     return ok
 
 
-def admissible_actions(
-    d: Any, e: Any, v: Any, w: Any, p: PlannerParams, side: PolicySide
-) -> BoolArray | None:
-    """The governors' admissible set of the 3 x 3 grid, as a mask over action indices (None: no governor).
+@dataclass(frozen=True, eq=False)
+class Admissible:
+    """The governors' admissible actions: the mask over action indices and its two factors."""
 
-    The constraints are separable: a_v by the stopping governor, a_omega by the turn governor, so the
-    mask of action i_v * N_a_omega + i_omega is A_v[i_v] and A_omega[i_omega]. The greedy policy and the
-    trainer choose among these actions (a state-dependent action constraint, as the paper calls its own
+    mask: BoolArray  # (n, N_a): action i_v * N_a_omega + i_omega is admissible
+    a_v_ok: BoolArray  # (n, N_a_v): the stopping governor admits this a_v level
+    a_w_ok: BoolArray  # (n, N_a_omega): the turn governor admits this a_omega level
+
+
+def admissible(d: Any, e: Any, v: Any, w: Any, p: PlannerParams, side: PolicySide) -> Admissible | None:
+    """The governors' admissible set of the 3 x 3 grid (None: no governor).
+
+    The two constraints factor: a_v by the stopping governor, a_omega by the turn governor, so action
+    i_v * N_a_omega + i_omega is admissible when both levels are; at rest before the goal the stopping
+    governor also excludes the actions that stay at rest (:func:`_idle_actions`). The greedy policy and
+    the trainer choose among these actions (a state-dependent action constraint, as the paper calls its own
     mechanisms); :func:`apply_policy_side` enforces the same sets on any other action.
     """
     if not (side.stop_governor or side.turn_governor):
@@ -377,7 +406,49 @@ def admissible_actions(
     n_w = len(_levels(p.a_omega_min_radps2, p.a_omega_max_radps2, p.da_omega_radps2))
     ok_v = stop_admissible(d, e, v, p) if side.stop_governor else np.ones((len(d), n_v), dtype=bool)
     ok_w = turn_admissible(d, e, w, p) if side.turn_governor else np.ones((len(d), n_w), dtype=bool)
-    return np.asarray((ok_v[:, :, None] & ok_w[:, None, :]).reshape(len(d), n_v * n_w), dtype=bool)
+    mask = np.asarray((ok_v[:, :, None] & ok_w[:, None, :]).reshape(len(d), n_v * n_w), dtype=bool)
+    if side.stop_governor:
+        idle = _idle_actions(d, e, v, w, p, side)
+        if idle is not None:
+            moving = mask & ~idle
+            mask = np.where(moving.any(axis=1, keepdims=True), moving, mask)
+    return Admissible(mask, ok_v, ok_w)
+
+
+def admissible_actions(
+    d: Any, e: Any, v: Any, w: Any, p: PlannerParams, side: PolicySide
+) -> BoolArray | None:
+    """The mask of :func:`admissible` (None: no governor)."""
+    adm = admissible(d, e, v, w, p, side)
+    return None if adm is None else adm.mask
+
+
+def _idle_actions(d: Any, e: Any, v: Any, w: Any, p: PlannerParams, side: PolicySide) -> BoolArray | None:
+    """Which actions leave a robot at rest where it is (None: no robot at rest).
+
+    At rest, a_v <= 0 keeps v = 0, and a_omega = 0, or hysteresis or zero-lock setting it to zero, keeps
+    omega = 0. The stopping governor excludes these before the goal: a frozen table whose at-rest values
+    stayed near their initialization would otherwise idle there until the timeout.
+    """
+    v = np.atleast_1d(np.asarray(v, dtype=np.float64))
+    w = np.atleast_1d(np.asarray(w, dtype=np.float64))
+    at_rest = (v == 0.0) & (w == 0.0)
+    if not at_rest.any():
+        return None
+    abs_e = np.abs(np.atleast_1d(np.asarray(e, dtype=np.float64)))
+    no_turn = np.zeros(len(v), dtype=bool)
+    if side.hysteresis:
+        no_turn |= abs_e < p.e_db_rad
+    if side.zero_lock is not ZeroLock.OFF:
+        no_turn |= (abs_e <= p.e_lock_rad) & (np.atleast_1d(np.asarray(d)) <= p.d_lock_m)
+    a_v_lv = _levels(p.a_v_min_mps2, p.a_v_max_mps2, p.da_v_mps2)
+    a_w_lv = _levels(p.a_omega_min_radps2, p.a_omega_max_radps2, p.da_omega_radps2)
+    a_v_col = np.repeat(a_v_lv, len(a_w_lv))
+    a_w_col = np.tile(a_w_lv, len(a_v_lv))
+    return np.asarray(
+        at_rest[:, None] & (a_v_col <= 0.0)[None, :] & ((a_w_col == 0.0)[None, :] | no_turn[:, None]),
+        dtype=bool,
+    )
 
 
 def _enforce(value: FloatArray, levels: FloatArray, ok: BoolArray, downward: bool) -> FloatArray:
@@ -418,7 +489,7 @@ def turn_governor(a_w: Any, d: Any, e: Any, w: Any, p: PlannerParams) -> tuple[F
     on_grid = np.abs(a_w[:, None] - levels[None, :]) < 1e-12
     fine = (on_grid & ok).any(axis=1)
     a_exec = np.where(fine, a_w, _enforce(a_w, levels, ok, downward=False))
-    hold = (d <= p.turn_hold_d_m) & (np.cos(e) > 0.0) & (np.abs(d * np.sin(e)) <= p.turn_hold_lateral_m)
+    hold = line_hold(d, e, p)
     a_exec = np.where(hold, -np.clip(w / p.dt_s, p.a_omega_min_radps2, p.a_omega_max_radps2), a_exec)
     return a_exec, a_exec != a_w
 
@@ -473,6 +544,18 @@ def apply_policy_side(
             w_next = np.clip(w + a_w * p.dt_s, p.omega_min_radps, p.omega_max_radps)
             lock_active = lock & (w_next != 0.0)
             omega_zero = lock
+    if side.stop_governor:
+        # No idling at rest before the goal (see _idle_actions): drive off with the smallest admissible a_v.
+        assert v is not None
+        v_arr = np.asarray(v, dtype=np.float64)
+        w_next = np.where(omega_zero, 0.0, np.clip(w + a_w * p.dt_s, p.omega_min_radps, p.omega_max_radps))
+        idle = (v_arr == 0.0) & (w == 0.0) & (a_v_out <= 0.0) & (w_next == 0.0)
+        if idle.any():
+            levels = _levels(p.a_v_min_mps2, p.a_v_max_mps2, p.da_v_mps2)
+            ok = stop_admissible(d, e, v_arr, p) & (levels > 0.0)[None, :]
+            start = idle & ok.any(axis=1)
+            a_v_out = np.where(start, levels[ok.argmax(axis=1)], a_v_out)
+            stop_active = stop_active | start
     return SideResult(a_v_out, a_w, omega_zero, hyst_active, lock_active, stop_active, turn_active)
 
 
@@ -490,11 +573,31 @@ def brake_step(v: Any, w: Any, p: PlannerParams) -> tuple[FloatArray, FloatArray
     return v1, w1
 
 
-def brake_move(
-    x: Any, y: Any, theta: Any, v: Any, w: Any, p: PlannerParams
-) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
-    """One braking step of the pose: :func:`brake_step`, then the pose update of equation 5."""
+def goal_brake_step(v: Any, w: Any, d: Any, e: Any, p: PlannerParams) -> tuple[FloatArray, FloatArray]:
+    """Ours, the post-goal brake under the stopping governor: :func:`brake_step`, except that v coasts on
+    (keeps its value) while its rest point still falls short of the goal's foot less ``stop_margin_m``.
+
+    The governor's rest point is exact only when it brakes every step; a step it coasted before the goal
+    leaves it short by up to one step's travel, which this recovers. It uses the measured d and e each step,
+    so in the closed loop a robot that lags its reference is carried on to the goal.
+    """
     v1, w1 = brake_step(v, w, p)
+    v = np.asarray(v, dtype=np.float64)
+    along = np.asarray(d, dtype=np.float64) * np.cos(e)
+    coast = (along > 0.0) & (brake_distance(v, -p.a_v_min_mps2 * p.dt_s, p.dt_s) <= along - p.stop_margin_m)
+    return np.where(coast, v, v1), w1
+
+
+def brake_move(
+    x: Any, y: Any, theta: Any, v: Any, w: Any, p: PlannerParams, goal: tuple[Any, Any] | None = None
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+    """One braking step of the pose: :func:`brake_step` (:func:`goal_brake_step` toward ``goal``), then the
+    pose update of equation 5."""
+    if goal is None:
+        v1, w1 = brake_step(v, w, p)
+    else:
+        d, e = goal_features(x, y, theta, goal[0], goal[1])
+        v1, w1 = goal_brake_step(v, w, d, e, p)
     dt = p.dt_s
     x1 = x + v1 * np.cos(theta) * dt
     y1 = y + v1 * np.sin(theta) * dt

@@ -7,8 +7,9 @@ Protocol (decisions; the paper gives only evalEpisodes = 1000 and a "fixed evalu
   bearing. The set depends only on (S, number of episodes): every controller and every execution mode is
   scored on the same goals.
 * the controller acts every dt on (d, e, v, omega) through equation 5; when d <= goalTol the reference
-  brakes to rest (:func:`env.brake_move`) and the episode ends at rest. Failure: timeout or leaving the
-  workspace.
+  brakes to rest (:func:`env.brake_move`; under the stopping governor, ours, v coasts while its rest point
+  is still short of the goal, :func:`env.goal_brake_step`) and the episode ends at rest. Failure: timeout
+  or leaving the workspace.
 
 Metrics (per episode, then averaged over episodes; ``position_rmse_m`` and the time metrics over the
 successful episodes):
@@ -78,6 +79,11 @@ class Controller(Protocol):
     def decide(self, d: Any, e: Any, v: Any, w: Any) -> Decision: ...
 
 
+def governs_the_brake(controller: Controller) -> bool:
+    """Whether the controller's post-goal brake is the stopping governor's (:func:`env.goal_brake_step`)."""
+    return bool(getattr(controller, "governed_brake", False))
+
+
 def eval_starts(p: PlannerParams, episodes: int, seed: int) -> Starts:
     """The fixed evaluation goal set of ``seed`` (see the module doc)."""
     rng = np.random.default_rng([seed, 0x60A1])  # a stream apart from training's, whatever the seed
@@ -130,6 +136,7 @@ class EpisodeStats:
 def rollout(controller: Controller, starts: Starts, p: PlannerParams, *, record: int = 0) -> EpisodeStats:
     """Run every episode of ``starts`` to its end (at rest after the goal, timeout or workspace failure)."""
     n = len(starts)
+    governed = governs_the_brake(controller)
     x, y, th = starts.x.copy(), starts.y.copy(), starts.theta.copy()
     v, w = starts.v.copy(), starts.w.copy()
     gx, gy = starts.gx, starts.gy
@@ -186,8 +193,9 @@ def rollout(controller: Controller, starts: Starts, p: PlannerParams, *, record:
             )
             drive_steps[drive] += 1
         if len(brake):
+            goal = (gx[brake], gy[brake]) if governed else None
             x1[nd:], y1[nd:], th1[nd:], v1[nd:], w1[nd:] = brake_move(
-                x[brake], y[brake], th[brake], v[brake], w[brake], p
+                x[brake], y[brake], th[brake], v[brake], w[brake], p, goal
             )
         # metrics of this step
         dw = w1 - w[idx]

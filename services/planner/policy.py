@@ -29,9 +29,10 @@ from services.planner.env import (
     PlannerError,
     PolicySide,
     ZeroLock,
-    admissible_actions,
+    admissible,
     apply_policy_side,
     brake_step,
+    goal_brake_step,
     goal_features,
     make_actions,
     make_bins,
@@ -77,6 +78,11 @@ class GreedyPolicy:
         self.q = np.asarray(q)
         self.side = side or profile_side(params, zero_lock=ZeroLock.CLAMP)
 
+    @property
+    def governed_brake(self) -> bool:
+        """The post-goal brake is the stopping governor's (:func:`env.goal_brake_step`)."""
+        return self.side.stop_governor
+
     def with_side(self, side: PolicySide) -> GreedyPolicy:
         return GreedyPolicy(self.q, self.params, side)
 
@@ -85,20 +91,18 @@ class GreedyPolicy:
         s = self.bins.index(d, e, v, w)
         rows = self.q[s]
         raw = np.asarray(rows.argmax(axis=-1), dtype=np.int64)
-        mask = admissible_actions(d, e, v, w, p, self.side)
-        if mask is None:
+        adm = admissible(d, e, v, w, p, self.side)
+        if adm is None:
             chosen = raw
             stop_active = turn_active = np.zeros(raw.shape, dtype=bool)
         else:
             # The governors restrict the choice: the best admissible action (the raw one if admissible).
-            chosen = np.asarray(np.where(mask, rows, -np.inf).argmax(axis=-1), dtype=np.int64)
+            chosen = np.asarray(np.where(adm.mask, rows, -np.inf).argmax(axis=-1), dtype=np.int64)
             i_v, i_w = np.divmod(raw, len(self.actions.a_w))
-            grid = mask.reshape(len(raw), len(self.actions.a_v), len(self.actions.a_w))
-            ok_v: BoolArray = np.asarray(grid.any(axis=2))
-            ok_w: BoolArray = np.asarray(grid.any(axis=1))
-            rows_i = np.arange(len(raw))
-            stop_active = ~ok_v[rows_i, i_v]
-            turn_active = ~ok_w[rows_i, i_w]
+            k = np.arange(len(raw))
+            changed = ~adm.mask[k, raw]
+            turn_active = changed & ~adm.a_w_ok[k, i_w]
+            stop_active = changed & ~turn_active
         a_v_raw, a_w_raw = self.actions.accelerations(chosen)
         side = apply_policy_side(a_w_raw, d, e, w, p, self.side, a_v=a_v_raw, v=v)
         stop_active = stop_active | side.stop_governor_active
@@ -323,7 +327,11 @@ class PlannerCore:
         if not self.reached and d <= goal.goal_tol_m:
             self.reached = True
         if self.reached:
-            self._brake()
+            if self.policy.governed_brake:
+                v, w = goal_brake_step(self.v, self.w, d, e, self.p)
+                self.v, self.w = float(v), float(w)
+            else:
+                self._brake()
             at_rest = self.v == 0.0 and self.w == 0.0
             event = at_rest and not self.at_rest_reported
             if event:

@@ -45,6 +45,7 @@ def test_eval_planner_prints_the_required_keys_with_the_baseline() -> None:
     assert set(METRIC_KEYS) <= set(result["baseline"]), "the baseline reports the same keys"
     assert 0.0 <= result["success_rate"] <= 1.0 and result["violations"] == 0
     assert result["meta"]["episodes"] == 50 and result["meta"]["mode"] == "FullExecution"
+    assert result["meta"]["profile"] == "planner_governed", "the planner's default is the governed table"
 
 
 def test_eval_modes_change_only_the_execution_logic(capsys) -> None:
@@ -58,7 +59,7 @@ def test_eval_modes_change_only_the_execution_logic(capsys) -> None:
 
 def test_train_planner_writes_table_metadata_and_curve(tmp_path, capsys) -> None:
     out = tmp_path / "q.npz"
-    argv = ["train", "planner", "--episodes", "200", "--seed", "3", "--out", str(out)]
+    argv = ["train", "planner", "--profile", "paper", "--episodes", "200", "--seed", "3", "--out", str(out)]
     argv += ["--eval-episodes", "10", "--plain-seconds", "0.3", "--json"]
     result = run_json(capsys, argv)
     assert out.is_file() and (tmp_path / "q.json").is_file()
@@ -81,6 +82,8 @@ def test_experiment_planner_small_run_has_all_three_tables(tmp_path, capsys) -> 
     argv = [
         "experiment",
         "planner",
+        "--profile",
+        "paper",
         "--runs",
         "2",
         "--seeds",

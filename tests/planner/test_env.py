@@ -325,3 +325,151 @@ def test_gymnasium_shaped_env_is_deterministic_per_seed() -> None:
     assert set(info) >= {"d_m", "e_rad", "v_mps", "omega_radps", "terms", "outcome"}
     assert info["outcome"] in ("running", "reached", "workspace", "timeout")
     assert RUNNING == 0
+
+
+# --- the governors (ours; off in the paper profile) -------------------------------------------------
+
+GOV = P.model_copy(
+    update={
+        "stop_governor": True,
+        "turn_governor": True,
+        "turn_pad_rad": 0.005,
+        "approach_radius_m": 1.0,
+        "approach_lateral_m": 0.02,
+    }
+)
+GOVERNORS_ONLY = PolicySide(False, ZeroLock.OFF, stop_governor=True, turn_governor=True)
+
+
+def test_paper_profile_has_no_governors_and_the_paper_ablations() -> None:
+    side = env.profile_side(P)
+    assert not side.stop_governor and not side.turn_governor
+    assert env.admissible_actions(one(1.0), one(0.1), one(0.1), one(0.0), P, side) is None
+    assert env.variants_for(P) == [name for name in env.VARIANTS if name not in env.GOVERNOR_VARIANTS]
+    assert len(env.variants_for(P)) == 8
+    assert set(env.variants_for(GOV)) >= {"NoGovernors", "NoStopGovernor", "NoTurnGovernor"}
+    no_side = env.variant("NoPolicySideLogic_ButRewards").execution_side(GOV)
+    assert no_side == PolicySide(False, ZeroLock.OFF, False, False), "no policy-side logic at all"
+
+
+@pytest.mark.parametrize("speed", [0.0, 0.005, 0.0125, 0.1, 0.2475, 0.25])
+def test_brake_distance_equals_repeated_braking(speed: float) -> None:
+    dv = 0.005
+    total, s = 0.0, speed
+    while s > 0:
+        total += s * P.dt_s
+        s = max(s - dv, 0.0)
+    assert float(env.brake_distance(speed, dv, P.dt_s)) == pytest.approx(total, abs=1e-12)
+
+
+def straight_run(d0: float, lateral: float, v0: float, params, steps: int = 4000):
+    """Drive along +x toward the goal (d0, lateral), always asking for full acceleration, governed, and
+    brake to rest once within goalTol (as the evaluation and the service do); return x and v at the end."""
+    x, y, th, v, w = one(0.0), one(0.0), one(0.0), one(v0), one(0.0)
+    gx, gy = one(d0), one(lateral)
+    for _ in range(steps):
+        d, e = goal_features(x, y, th, gx, gy)
+        if d[0] <= params.goal_tol_m:
+            while v[0] > 0 or w[0] != 0:
+                x, y, th, v, w = brake_move(x, y, th, v, w, params, (gx, gy))
+            return float(x[0]), 0.0
+        out = apply_policy_side(one(0.0), d, e, w, params, GOVERNORS_ONLY, a_v=one(0.1), v=v)
+        x, y, th, v, w = kinematics(x, y, th, v, w, out.a_v, out.a_w, params)
+        if v[0] == 0.0 and out.a_v[0] <= 0.0:
+            break
+    return float(x[0]), float(v[0])
+
+
+def test_stopping_governor_brings_the_robot_to_rest_at_the_goal() -> None:
+    for d0 in (0.35, 0.7, 2.0, 5.3):
+        for v0 in (0.0, 0.05, 0.15, 0.25):
+            for lateral in (0.0, 0.06):
+                if float(env.brake_distance(v0, 0.005, P.dt_s)) > d0:
+                    continue  # it cannot stop in time from here, nothing can
+                x, v = straight_run(d0, lateral, v0, GOV.model_copy(update={"approach_radius_m": 0.0}))
+                case = f"d0 = {d0}, v0 = {v0}, lateral = {lateral}: rests at x = {x:.5f}"
+                assert v == 0.0, case
+                assert x <= d0 + 1e-9, "never passes the goal's foot: " + case
+                assert d0 - x <= 5e-4, "and rests within half a millimetre of it: " + case
+
+
+def test_stopping_governor_leaves_a_line_that_misses_the_goal_alone() -> None:
+    params = GOV.model_copy(update={"approach_radius_m": 0.0})
+    ok = env.stop_admissible(one(0.3), one(math.atan2(0.2, 0.3)), one(0.25), params)
+    assert ok.all(), "the heading line passes 0.2 m from the goal: it will not stop there"
+    margin = params.model_copy(update={"stop_margin_m": 0.05})
+    x, _ = straight_run(2.0, 0.0, 0.0, margin)
+    assert 2.0 - 0.05 - 5e-4 <= x <= 2.0 - 0.05 + 1e-9, "the margin moves the rest point short"
+
+
+def test_approach_disk_is_entered_on_a_straight_line_only() -> None:
+    # aimed 0.3 m beside the goal: the robot must rest before it enters the 1 m disk
+    x, v = straight_run(2.5, 0.3, 0.25, GOV)
+    assert v == 0.0 and math.hypot(2.5 - x, 0.3) >= 1.0 - 1e-9, f"rests at x = {x:.3f}, inside the disk"
+    # aimed within approach_lateral_m: the disk is no obstacle, the goal's foot is the rest point
+    x, _ = straight_run(2.5, 0.01, 0.25, GOV)
+    assert 2.5 - x <= 5e-4
+    inside = env.stop_admissible(one(0.5), one(0.3), one(0.0), GOV)
+    np.testing.assert_array_equal(inside, [[True, False, False]], err_msg="inside, misaligned: stay at rest")
+
+
+@pytest.mark.parametrize("e0", [-3.0, -0.2, 0.012, 1.0])
+def test_turn_governor_turns_in_place_without_overshoot_or_reversal(e0: float) -> None:
+    rng = np.random.default_rng(int(1000 * abs(e0)))
+    for greedy in ("toward", "random"):
+        th, w = one(0.0), one(0.0)
+        gx, gy = one(5.0 * math.cos(e0)), one(5.0 * math.sin(e0))
+        for _ in range(700 if greedy == "toward" else 300):
+            _, e = goal_features(0.0, 0.0, th, gx, gy)
+            want = math.copysign(0.02, e0) if greedy == "toward" else float(rng.choice([-0.02, 0.0, 0.02]))
+            out = apply_policy_side(one(want), one(5.0), e, w, GOV, GOVERNORS_ONLY, a_v=one(-0.1), v=one(0.0))
+            _, _, th, _, w = kinematics(0.0, 0.0, th, 0.0, w, -0.1, out.a_w, GOV)
+            _, e1 = goal_features(0.0, 0.0, th, gx, gy)
+            assert w[0] * math.copysign(1.0, e0) >= -1e-12, f"{greedy}: turned away from the goal"
+            assert e1[0] * math.copysign(1.0, e0) >= GOV.turn_pad_rad - 1e-9 or abs(e0) < GOV.turn_pad_rad, (
+                f"{greedy}: the heading error crossed the pad (e = {e1[0]:.5f})"
+            )
+        if greedy == "toward":
+            assert abs(w[0]) < 1e-12, "ends at rest"
+            assert abs(e1[0]) <= GOV.turn_pad_rad + 1e-3, f"ends aligned, e = {e1[0]:.5f}"
+
+
+def test_line_hold_brakes_the_turn_inside_the_approach_disk() -> None:
+    d, e = one(0.8), one(math.asin(0.01 / 0.8))  # the line passes 1 cm from the goal
+    out = apply_policy_side(one(0.02), d, e, one(0.005), GOV, GOVERNORS_ONLY, a_v=one(0.0), v=one(0.1))
+    assert out.a_w[0] == pytest.approx(-0.02) and out.turn_governor_active[0]
+    out = apply_policy_side(one(0.02), d, e, one(0.0005), GOV, GOVERNORS_ONLY, a_v=one(0.0), v=one(0.1))
+    assert 0.0005 + out.a_w[0] * GOV.dt_s == pytest.approx(0.0), "exactly to zero, within the limit"
+    far = apply_policy_side(one(0.02), one(1.5), e, one(0.005), GOV, GOVERNORS_ONLY, a_v=one(0.0), v=one(0.1))
+    assert far.a_w[0] == 0.02, "outside the disk the turn is free (toward the goal)"
+
+
+def test_governed_robot_never_idles_at_rest_before_the_goal() -> None:
+    mask = env.admissible_actions(one(6.0), one(0.004), one(0.0), one(0.0), GOV, env.profile_side(GOV))
+    assert mask is not None
+    a_v, a_w = make_actions(GOV).accelerations(np.arange(9))
+    assert not mask[0][a_v <= 0].any(), "aligned at rest (hysteresis holds omega): it must drive off"
+    out = apply_policy_side(one(0.0), one(6.0), one(0.004), one(0.0), GOV, env.profile_side(GOV),
+                            a_v=one(-0.1), v=one(0.0))  # fmt: skip
+    assert out.a_v[0] == 0.1 and out.stop_governor_active[0]
+
+
+def test_enforcement_agrees_with_the_admissible_mask() -> None:
+    rng = np.random.default_rng(2)
+    n = 3000
+    d = np.exp(rng.uniform(math.log(0.05), math.log(15.0), n))
+    e = rng.uniform(-math.pi, math.pi, n) * rng.choice([1.0, 0.01], n)
+    v = 0.005 * rng.integers(0, 51, n)
+    w = 0.001 * rng.integers(-150, 151, n)
+    side = GOVERNORS_ONLY
+    mask = env.admissible_actions(d, e, v, w, GOV, side)
+    assert mask is not None and mask.any(axis=1).all(), "never an empty admissible set"
+    actions = make_actions(GOV)
+    for a in range(actions.n):
+        a_v, a_w = actions.accelerations(np.full(n, a))
+        out = apply_policy_side(a_w, d, e, w, GOV, side, a_v=a_v, v=v)
+        executed = actions.nearest(out.a_v, out.a_w)
+        assert mask[np.arange(n), executed].all(), f"action {a}: enforced onto an inadmissible action"
+        kept = mask[:, a]
+        np.testing.assert_array_equal(out.a_v[kept], a_v[kept])
+        np.testing.assert_allclose(out.a_w[kept], a_w[kept], atol=1e-12)

@@ -67,7 +67,7 @@ class Scripted:
         n = len(d)
         z = np.zeros(n, dtype=bool)
         i = np.full(n, -1)
-        return Decision(np.full(n, -0.1), np.full(n, a), z, i, i, i, z, z.copy())
+        return Decision(np.full(n, -0.1), np.full(n, a), z, i, i, i, z, z.copy(), z.copy(), z.copy())
 
 
 def test_flips_and_total_variation_of_omega_are_counted() -> None:
@@ -96,7 +96,9 @@ def test_summarize_pools_success_rmse_and_activity() -> None:
         violations=np.zeros(n),
         hysteresis_steps=np.array([1.0, 0, 0, 0]),
         zero_lock_steps=np.array([0.0, 2, 0, 0]),
-        modified_steps=np.array([1.0, 2, 0, 0]),
+        stop_governor_steps=np.array([0.0, 0, 4, 0]),
+        turn_governor_steps=np.zeros(n),
+        modified_steps=np.array([1.0, 2, 4, 0]),
         decision_steps=np.array([100.0, 100, 100, 100]),
         clamp_max_jump_radps=0.0,
     )
@@ -109,6 +111,7 @@ def test_summarize_pools_success_rmse_and_activity() -> None:
     assert m["hysteresis_active_pct"] == pytest.approx(0.25) and m["zero_lock_active_pct"] == pytest.approx(
         0.5
     )
+    assert m["stop_governor_active_pct"] == pytest.approx(1.0) and m["turn_governor_active_pct"] == 0.0
 
 
 def test_baseline_reaches_every_goal_within_the_limits() -> None:

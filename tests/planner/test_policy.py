@@ -12,12 +12,14 @@ from services.planner.env import PlannerError, PolicySide, Starts, ZeroLock, bra
 from services.planner.evaluate import evaluate, rollout
 from services.planner.policy import (
     ARTIFACT_DIR,
+    DEFAULT_PLANNER_PROFILE,
     Goal,
     GreedyPolicy,
     PlannerCore,
     find_shipped_table,
     load_policy,
     load_qtable,
+    planner_profile,
     save_qtable,
 )
 from shared.params import load_params
@@ -26,9 +28,10 @@ PARAMS = load_params("paper")
 P = PARAMS.planner
 
 
-@pytest.fixture(scope="module")
-def policy() -> GreedyPolicy:
-    return load_policy(PARAMS)
+@pytest.fixture(scope="module", params=["paper", DEFAULT_PLANNER_PROFILE])
+def policy(request) -> GreedyPolicy:
+    """The paper's shipped table and the service's default (governed) one."""
+    return load_policy(load_params(request.param))
 
 
 def shipped_profiles() -> list[str]:
@@ -36,7 +39,7 @@ def shipped_profiles() -> list[str]:
 
 
 def test_every_profile_with_a_shipped_table_finds_it() -> None:
-    assert "paper" in shipped_profiles()
+    assert {"paper", DEFAULT_PLANNER_PROFILE} <= set(shipped_profiles())
     for profile in shipped_profiles():
         path = find_shipped_table(load_params(profile))
         assert path.is_file() and path.stat().st_size < 3_000_000, "shipped tables stay small"
@@ -131,7 +134,9 @@ def test_core_brakes_to_rest_after_the_goal_and_reports_once(policy: GreedyPolic
     core = PlannerCore(policy)
     core.set_goal(Goal("m", 2, 0.05, 0.0, 0.10))
     core.v, core.w = 0.2, 0.01
-    outs = [core.step(0.0, 0.0, 0.0) for _ in range(60)]
+    # The pose held on the goal: under the stopping governor's post-goal brake, v would otherwise coast
+    # on toward a goal ahead that this frozen pose never reaches (tested in test_env).
+    outs = [core.step(0.05, 0.0, 0.0) for _ in range(60)]
     n = int(brake_steps_needed(0.2, 0.01, P))
     assert [o.v_mps for o in outs[:3]] == pytest.approx([0.195, 0.19, 0.185])
     assert all(o.goal_reached == (i >= n - 1) for i, o in enumerate(outs))
@@ -157,3 +162,29 @@ def test_core_without_goal_or_pose_answers_invalid_and_brakes_its_integrator(pol
     assert (
         out.valid and out.state_index >= 0 and out.action_raw >= 0 and abs(out.v_mps - 0.085) <= 0.005 + 1e-12
     )
+
+
+def test_planner_profile_defaults_to_the_governed_table_unless_told(tmp_path) -> None:
+    assert planner_profile(None, "paper") == DEFAULT_PLANNER_PROFILE == "planner_governed"
+    assert planner_profile("paper", "paper") == "paper", "an explicit choice wins"
+    changed = "planner_tuned"  # a system profile that changes the planner
+    assert planner_profile(None, changed) == changed
+    other = tmp_path / "other.toml"
+    other.write_text("[supervisor]\nzeta_m = 3.0\n")
+    assert planner_profile(None, str(other)) == DEFAULT_PLANNER_PROFILE, "changes other layers only"
+
+
+def test_governed_policy_chooses_admissible_actions_and_counts_the_governors() -> None:
+    params = load_params(DEFAULT_PLANNER_PROFILE)
+    pol = load_policy(params)
+    # at rest 6 m away, aligned: the frozen table may prefer to stay, the governor makes it drive off;
+    # driving at full speed 0.2 m before the goal on a straight line: it must brake.
+    d = np.array([6.0, 0.2, 0.8])
+    e = np.array([0.004, 0.0, 0.3])
+    v = np.array([0.0, 0.25, 0.2])
+    w = np.array([0.0, 0.0, 0.0])
+    dec = pol.decide(d, e, v, w)
+    assert dec.a_v[0] > 0 and dec.a_v[1] == pytest.approx(-0.1)
+    assert dec.a_v[2] == pytest.approx(-0.1), "inside the approach disk, misaligned: brake to turn first"
+    paper_like = pol.with_side(PolicySide(True, ZeroLock.CLAMP)).decide(d, e, v, w)
+    assert not paper_like.stop_governor_active.any() and not paper_like.turn_governor_active.any()

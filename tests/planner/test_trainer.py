@@ -5,10 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from services.planner.env import BatchEnv, admissible_actions, profile_side, training_starts
 from services.planner.trainer import (
     batched_q_update,
     epsilon_schedule,
     greedy_actions,
+    random_admissible,
     td_targets,
     train,
     train_plain,
@@ -119,3 +121,39 @@ def test_plain_baseline_runs_the_same_algorithm() -> None:
     assert np.any(plain.q != 0)
     budget = train_plain(params, 10_000, seed=0, time_budget_s=0.2)
     assert 0 < budget.episodes < 10_000, "the time budget stops the plain baseline early"
+
+
+def governed_params() -> Params:
+    """The default profile (governors on) with short episodes."""
+    base = load_params("planner_governed")
+    planner = base.planner.model_copy(update={"episode_timeout_s": 10.0, "train_d_max_m": 2.0})
+    return base.model_copy(update={"planner": planner})
+
+
+def test_greedy_and_targets_respect_the_admissible_mask() -> None:
+    q = np.zeros((2, 9))
+    q[0] = np.arange(9.0)
+    mask = np.zeros((3, 9), dtype=bool)
+    mask[0, [1, 4]] = True
+    mask[1, :] = True
+    mask[2, [0, 2]] = True
+    s = np.array([0, 0, 1])
+    np.testing.assert_array_equal(greedy_actions(q, s, None, mask), [4, 8, 0])
+    assert set(greedy_actions(q, np.array([1] * 200), np.random.default_rng(0), mask[[2] * 200])) == {0, 2}
+    targets = td_targets(q, np.zeros(3), s, np.array([False, False, True]), 0.5, mask)
+    np.testing.assert_allclose(targets, [0.5 * 4.0, 0.5 * 8.0, 0.0])
+    picks = random_admissible(np.random.default_rng(1), mask[[0] * 500])
+    assert set(picks) == {1, 4}
+
+
+def test_governed_training_is_seeded_and_explores_only_admissible_actions() -> None:
+    params = governed_params()
+    a = train(params, 200, seed=4, n_envs=64)
+    b = train(params, 200, seed=4, n_envs=64)
+    np.testing.assert_array_equal(a.q, b.q)
+    env = BatchEnv(params, profile_side(params.planner))
+    env.reset(training_starts(np.random.default_rng(0), 500, params.planner))
+    mask = admissible_actions(env.d, env.e, env.v, env.w, params.planner, env.side)
+    assert mask is not None and not mask.all(), "the governors constrain some start states"
+    plain = train_plain(params, 20, seed=0)
+    assert plain.episodes == 20 and np.any(plain.q != 0), "the plain loop runs the governed algorithm too"
