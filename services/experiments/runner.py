@@ -102,7 +102,10 @@ class Record:
                 self.poses.append(msg)
             elif isinstance(msg, Truth):
                 self.truths.append(msg)
-                if self.completed_at_s is not None and msg.stamp_s > self.completed_at_s + FAULT_WATCH_S:
+                done_at = self.completed_at_s
+                watched = done_at is not None and msg.stamp_s > done_at + FAULT_WATCH_S
+                # After a brake the run ends with the safe return (END_REASONS), however long it takes.
+                if watched and not any(t.to_mode == Mode.BRAKE for t in self.transitions):
                     self.done.set()
             elif isinstance(msg, Command):
                 self.commands.append(msg)
@@ -131,7 +134,9 @@ def run_experiment(spec: Spec) -> dict[str, Any]:
     group = ProcessGroup()
     record = Record(expect_fault=spec.fault is not None)
     mission_id = f"exp-{spec.terrain}-{spec.seed}"
-    max_robot_s = spec.max_robot_s or 120.0 + 60.0 * (len(spec.goals) + 1)
+    # Robot-time budget: a leg of the field sequences takes 50-60 s on asphalt and up to 120 s on soft soil,
+    # where slow turns in place mostly slip (measured; README, "Closed loop"), plus the return.
+    max_robot_s = spec.max_robot_s or 120.0 + 150.0 * (len(spec.goals) + 1)
     try:
         start_stack(
             settings,
@@ -293,9 +298,10 @@ def summarize(spec: Spec, record: Record, wall_s: float, mission_id: str) -> dic
             "detected_reason": brakes[0].reason if brakes else None,
             "modes": modes,
         }
-    # Robot time of the mission's end (deterministic in lockstep), else of the last frame seen.
+    # Robot time of the run's end, deterministic in lockstep: the last ending transition (the safe site
+    # reached after a fault on the last goal comes after mission_complete), else the last frame seen.
     ends = [m["t_s"] for m in modes if m["reason"] in END_REASONS]
-    robot_s = float(ends[0]) if ends else (record.truths[-1].stamp_s if record.truths else 0.0)
+    robot_s = float(ends[-1]) if ends else (record.truths[-1].stamp_s if record.truths else 0.0)
     brakes_any = [m for m in modes if m["to"] == "BRAKE"]
     return {
         "terrain": spec.terrain,

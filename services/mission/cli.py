@@ -3,8 +3,8 @@
 The demo starts a router on a free loopback port and every service (robot, localization, planner, actuator,
 supervisor, mission) as separate processes, logging to files under ``runs/demo-<time>/``. When all of them
 hold their liveliness tokens it submits the paper's asphalt sequence through the mission service's HTTP
-API with a pose fault (a 0.5 m jump for 0.25 s) that fires on arrival at goal 4, so the supervisor brakes on
-the leg to goal 5 and the robot returns to the safe site, as in the paper's table 6. It prints the
+API with a pose fault (a 0.5 m jump for 0.25 s) that fires on arrival at goal 5, the last, so the supervisor
+brakes there and the robot returns to the safe site, as in the paper's table 6. It prints the
 dashboard's URL (with the API token in the fragment, so the page's buttons work), logs each goal as it
 ends, and prints the results table when the robot rests at the safe site. Then the stack keeps running for
 the dashboard until Ctrl-C (``--exit-at-end`` stops it at once). Ctrl-C stops everything at any time.
@@ -41,6 +41,8 @@ SEQUENCES = {
 }
 FAULT_KINDS = ("pose_jump", "heading_jump", "pose_dropout", "pose_freeze", "pose_noise", "pose_delay", "none")
 END_STATES = ("awaiting_ack", "completed", "cancelled", "rejected", "failed")
+# A fault armed on arrival at the last goal acts after the mission completed: follow it this long (robot s).
+WATCH_AFTER_COMPLETE_S = 10.0
 STACK = ("robot", "localization", "planner", "actuator", "supervisor", "mission")
 STALL_S = 15.0  # wall seconds without new robot time before the demo says so
 
@@ -65,7 +67,7 @@ def register(commands: Any, groups: dict[str, Any]) -> None:
     p.add_argument(
         "--fault-goal",
         type=int,
-        help="inject on arrival at this goal (1-based, as the paper counts; default: the last but one)",
+        help="inject on arrival at this goal (1-based, as the paper counts; default: the last, the paper's)",
     )
     p.add_argument("--seed", type=int, help="simulation seed")
     p.add_argument("--out", type=Path, help="folder for the logs and the database (default runs/demo-<time>)")
@@ -89,7 +91,7 @@ def _demo(args: argparse.Namespace) -> int:
         except ValueError as exc:
             sys.stderr.write(f"goalreach demo: --goals: {exc}\n")
             return 2
-    fault_goal = args.fault_goal if args.fault_goal is not None else len(goals) - 1
+    fault_goal = args.fault_goal if args.fault_goal is not None else len(goals)
     if args.fault != "none" and not 1 <= fault_goal <= len(goals):
         sys.stderr.write(f"goalreach demo: --fault-goal must be between 1 and {len(goals)}\n")
         return 2
@@ -173,7 +175,8 @@ def _demo(args: argparse.Namespace) -> int:
         fault_text = f", {args.fault} on arrival at goal {fault_goal}" if args.fault != "none" else ""
         what = "custom goals" if args.goals else f"the paper's {args.sequence} sequence"
         log.info("mission %s: %d goals (%s%s)", mission["id"], len(goals), what, fault_text)
-        mission = _follow(api, mission["id"], group, stop, args.timeout_s)
+        watch = args.fault != "none" and fault_goal == len(goals)
+        mission = _follow(api, mission["id"], group, stop, args.timeout_s, watch_after_complete=watch)
         if mission["state"] not in ("awaiting_ack", "completed"):
             code = 1
         if not stop.is_set():
@@ -254,9 +257,22 @@ def _wait_stack(api: Api, robot_id: str, group: Any, stop: threading.Event, out:
     raise DemoError("stopped before the stack was up")
 
 
-def _follow(api: Api, mission_id: str, group: Any, stop: threading.Event, timeout_s: float) -> dict[str, Any]:
-    """Log goals and mode changes until the mission ends (or the robot waits at the safe site)."""
+def _follow(
+    api: Api,
+    mission_id: str,
+    group: Any,
+    stop: threading.Event,
+    timeout_s: float,
+    watch_after_complete: bool = False,
+) -> dict[str, Any]:
+    """Log goals and mode changes until the mission ends (or the robot waits at the safe site).
+
+    ``watch_after_complete``: a fault is armed on arrival at the last goal, so a completed mission is
+    followed on until the robot rests at the safe site, or for WATCH_AFTER_COMPLETE_S of robot time while
+    the supervisor stays in RUN (the supervisor watches a completed mission's localization).
+    """
     deadline = time.monotonic() + timeout_s
+    completed_at_s: float | None = None
     seen: dict[int, str] = {}
     after_id = 0
     robot_s, robot_s_wall, stalled = -1.0, time.monotonic(), False
@@ -285,7 +301,14 @@ def _follow(api: Api, mission_id: str, group: Any, stop: threading.Event, timeou
                 err = f"{g['error_m']:.3f} m" if g["error_m"] is not None else "-"
                 log.info("%s (%g, %g) %s: final %s, error %s", name, g["x"], g["y"], g["state"], final, err)
         if mission["state"] in END_STATES:
-            return mission
+            if not (watch_after_complete and mission["state"] == "completed"):
+                return mission
+            if mission.get("safe_site", {}).get("state") in ("reached", "aborted"):
+                return mission
+            sup = api.get("/api/v1/supervisor")
+            completed_at_s = robot_s if completed_at_s is None else completed_at_s
+            if sup is not None and sup["mode"] == "RUN" and robot_s > completed_at_s + WATCH_AFTER_COMPLETE_S:
+                return mission
         frame = api.get("/api/v1/telemetry")
         now = time.monotonic()
         if frame is not None and frame["robot_s"] is not None and frame["robot_s"] != robot_s:

@@ -51,14 +51,20 @@ class BodyParams:
 class DriveParams:
     """Nominal hydraulic in-wheel drive chain (one per wheel)."""
 
-    # Spool overlap: commands below this fraction of full stroke deliver no flow.
-    deadband: float = 0.012
+    # Spool overlap: commands below this fraction of full stroke deliver no flow (2 %, was 1.2 %: with the
+    # milder metering below it keeps the speed at a given small command near where it was, while the
+    # slope dv/du in the envelope rises to the ~8 m/s per unit the command scale is meant to give).
+    deadband: float = 0.02
     # Pilot stage + swash-plate (or main spool) response, first order.
     lag_s: float = 0.25
-    # Progressive metering notches: flow ~ opening^n, finer near the null.
-    metering_exponent: float = 1.15
-    # No-load rim speed at full command (transport range); sets the pump's full flow.
-    v_top_mps: float = 8.0
+    # Progressive metering notches: flow ~ opening^n, finer near the null. Mildly progressive (1.05, was
+    # 1.15): at 1.15 the slope dv/du in the 0-0.45 m/s envelope fell to 5-6 m/s per command unit, so the
+    # paper's eps = 1 gave a loop gain of only ~3 instead of the ~4 the command scale is meant to give.
+    metering_exponent: float = 1.05
+    # No-load rim speed at full command, m/s (32 km/h road-transport range of a hydrostatic drive; was 8);
+    # sets the pump's full flow. With n = 1.05 and the 2 % overlap, dv/du is 7.5-9 m/s per unit over the
+    # 0.02-0.45 m/s envelope, so eps = 1 gives a loop gain of about 4.
+    v_top_mps: float = 9.0
     # 150 cm^3/rev motor behind a 21:1 planetary hub: displacement per wheel radian.
     motor_displacement_m3_per_rev: float = 150e-6
     gear_ratio: float = 21.0
@@ -125,7 +131,8 @@ class SensorParams:
 class WheelSpread:
     """Relative spread (one standard deviation) of each drive parameter across the four wheels."""
 
-    deadband: float = 0.15
+    # 9 % of the 2 % overlap (was 15 % of 1.2 %): the same absolute spread, about 0.002 of full stroke.
+    deadband: float = 0.09
     lag_s: float = 0.10
     metering_exponent: float = 0.03
     v_top_mps: float = 0.04

@@ -171,17 +171,17 @@ def test_demo_runs_to_the_results_table_in_lockstep(tmp_path) -> None:
         "--port",
         str(port),
         "--goals",
-        "2,0;2,2;0,2",
-        "--fault-goal",
-        "2",
+        "2,0;2,2",
         "--out",
         str(tmp_path),
     ]
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
     assert out.returncode == 0, out.stderr[-4000:]
     result = json.loads(out.stdout.strip().splitlines()[-1])
-    assert result["state"] == "awaiting_ack", result
+    # The default fault fires on arrival at the last goal, as in the paper's tables 6 and 7: the mission
+    # completes, the supervisor brakes on the faulty pose after it, and the robot returns to the safe site.
+    assert result["state"] == "completed", result
     states = [g["state"] for g in result["mission"]["goals"]]
-    assert states == ["reached", "reached", "aborted"], states
+    assert states == ["reached", "reached"], states
     assert result["mission"]["safe_site"]["state"] == "reached" and result["rmse_m"] <= 0.10
     assert (tmp_path / "mission.sqlite3").exists() and (tmp_path / "supervisor.log").exists()

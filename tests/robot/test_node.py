@@ -115,6 +115,10 @@ def run_lockstep_once(router_endpoint: str, services, make_bus, seed: int, robot
         pub.put(WheelCmd(stamp_s=item.msg.stamp_s, u=u))
         if item.msg.stamp_s >= 3.0:
             break
+    # The raw subscriber is a second subscriber: its callback for the last state may still be running.
+    settle = time.monotonic() + 2.0
+    while len(raw) < 301 and time.monotonic() < settle:
+        time.sleep(0.01)
     return raw[:301]
 
 
