@@ -134,16 +134,8 @@ class RobotNode:
     # -- publishing --------------------------------------------------------------------------------
 
     def _publish(self, obs: WheelObservation) -> None:
-        self._pub_state.put(
-            WheelState(
-                stamp_s=obs.stamp_s,
-                seq=obs.tick,
-                wheel_speed_mps=list(obs.wheel_speed_mps),
-                drive_pressure_pa=list(obs.drive_pressure_pa),
-                watchdog_tripped=obs.watchdog_tripped,
-                lockstep=self.lockstep,
-            )
-        )
+        # On a camera frame the truth goes first: it starts the frame's chain (localization -> planner ->
+        # supervisor -> actuator) that the answer to this wheel state waits for in lockstep.
         if self.robot.is_frame_tick:
             t = self.robot.truth()
             self._pub_truth.put(
@@ -157,6 +149,16 @@ class RobotNode:
                     omega_radps=t.omega_radps,
                 )
             )
+        self._pub_state.put(
+            WheelState(
+                stamp_s=obs.stamp_s,
+                seq=obs.tick,
+                wheel_speed_mps=list(obs.wheel_speed_mps),
+                drive_pressure_pa=list(obs.drive_pressure_pa),
+                watchdog_tripped=obs.watchdog_tripped,
+                lockstep=self.lockstep,
+            )
+        )
 
     # -- main loop ---------------------------------------------------------------------------------
 
@@ -208,7 +210,24 @@ class RobotNode:
             self._apply_faults()
             self._publish(obs)
         self.stats.wall_s = time.monotonic() - started
+        if self.lockstep and len(self.stats.waits_s) > 10:
+            self._log_waits()
         return self.stats
+
+    def _log_waits(self) -> None:
+        """Where lockstep wall time goes: the answer wait of camera-frame ticks against the others."""
+        frame = self.robot.params.ticks_per_frame
+        waits = self.stats.waits_s
+        on = sorted(w for i, w in enumerate(waits) if i % frame == 0)
+        off = sorted(w for i, w in enumerate(waits) if i % frame != 0)
+        log.info(
+            "lockstep: %d ticks in %.1f s wall; median answer wait %.3f ms (frame ticks %.3f, others %.3f)",
+            len(waits),
+            self.stats.wall_s,
+            1e3 * sorted(waits)[len(waits) // 2],
+            1e3 * on[len(on) // 2] if on else float("nan"),
+            1e3 * off[len(off) // 2] if off else float("nan"),
+        )
 
     def _drain(self) -> None:
         while (item := self.inbox.get(0.0)) is not None:

@@ -96,10 +96,9 @@ def test_bench_reports_every_metric_and_is_deterministic(maps) -> None:
 
 
 @pytest.mark.slow
-def test_ff_fb_beats_its_parts_and_matches_the_tuned_pi_on_both_terrains(maps, tmp_path) -> None:
+def test_ff_fb_beats_its_parts_and_the_tuned_pi_on_both_terrains(maps, tmp_path) -> None:
     """The issue's targets: FF+FB side RMSE <= 1/4 of FF-only's and of FB-only's, steady-state error
-    <= 0.006 m/s, and better than the tuned PI. The last is met on asphalt (0.89x) and missed by 2 % on
-    soft soil (1.02x; services/actuator/README.md, section 6), so PI is held to a 5 % band here."""
+    <= 0.006 m/s, and lower side RMSE than the tuned PI baseline."""
     tuning = tune_pi(PARAMS, 90.0)
     for terrain in ("asphalt", "soft"):
         r = bench_tracking(terrain, PARAMS, maps, plots=tmp_path, pi_gains=(tuning["kp"], tuning["ki"]))
@@ -107,9 +106,7 @@ def test_ff_fb_beats_its_parts_and_matches_the_tuned_pi_on_both_terrains(maps, t
         ff_fb = c["ff_fb"]["side_rmse_mps"]
         assert ff_fb <= 0.25 * c["ff_only"]["side_rmse_mps"], f"{terrain}: {r['ratios']}"
         assert ff_fb <= 0.25 * c["fb_only"]["side_rmse_mps"], f"{terrain}: {r['ratios']}"
-        assert ff_fb <= 1.05 * c["pi"]["side_rmse_mps"], f"{terrain}: {r['ratios']}"
-        if terrain == "asphalt":
-            assert ff_fb < c["pi"]["side_rmse_mps"], f"{terrain}: {r['ratios']}"
+        assert ff_fb < c["pi"]["side_rmse_mps"], f"{terrain}: {r['ratios']}"
         assert c["ff_fb"]["steady_state_error_mps"] <= 0.006
         assert c["ff_fb"]["step"]["steady_state_error_mps"] <= 0.006
         assert all(p.endswith(".png") for p in r["plots"])
