@@ -379,32 +379,16 @@ class Database:
         limit: int = 100,
         newest_first: bool = True,
     ) -> list[TransitionRow]:
-        clauses: list[str] = ["id > ?"]
-        params: list[Any] = [after_id]
-        if robot_id is not None:
-            clauses.append("robot_id = ?")
-            params.append(robot_id)
-        if mission_id is not None:
-            clauses.append("mission_id = ?")
-            params.append(mission_id)
+        where, params = _robot_mission_filter(robot_id, mission_id, ["id > ?"], [after_id])
         order = "DESC" if newest_first else "ASC"
         rows = self._query(
-            f"SELECT * FROM transitions WHERE {' AND '.join(clauses)} ORDER BY id {order} LIMIT ?",
-            [*params, limit],
+            f"SELECT * FROM transitions WHERE {where} ORDER BY id {order} LIMIT ?", [*params, limit]
         )
         return [_transition(r) for r in rows]
 
     def count_transitions(self, robot_id: str | None = None, mission_id: str | None = None) -> int:
-        clauses, params = ["1 = 1"], []
-        if robot_id is not None:
-            clauses.append("robot_id = ?")
-            params.append(robot_id)
-        if mission_id is not None:
-            clauses.append("mission_id = ?")
-            params.append(mission_id)
-        return int(
-            self._query(f"SELECT COUNT(*) FROM transitions WHERE {' AND '.join(clauses)}", params)[0][0]
-        )
+        where, params = _robot_mission_filter(robot_id, mission_id)
+        return int(self._query(f"SELECT COUNT(*) FROM transitions WHERE {where}", params)[0][0])
 
     def reaction_to(
         self, fault: FaultRow, applied_s: float, window_s: float, limit: int = 10
@@ -494,14 +478,7 @@ class Database:
     def list_faults(
         self, robot_id: str | None = None, mission_id: str | None = None, limit: int = 50, offset: int = 0
     ) -> tuple[list[FaultRow], int]:
-        clauses, params = ["1 = 1"], []
-        if robot_id is not None:
-            clauses.append("robot_id = ?")
-            params.append(robot_id)
-        if mission_id is not None:
-            clauses.append("mission_id = ?")
-            params.append(mission_id)
-        where = " AND ".join(clauses)
+        where, params = _robot_mission_filter(robot_id, mission_id)
         total = int(self._query(f"SELECT COUNT(*) FROM faults WHERE {where}", params)[0][0])
         rows = self._query(
             f"SELECT * FROM faults WHERE {where} ORDER BY created_at DESC, rowid DESC LIMIT ? OFFSET ?",
@@ -563,3 +540,18 @@ def _transition(r: sqlite3.Row) -> TransitionRow:
         goal_index=r["goal_index"],
         received_at=r["received_at"],
     )
+
+
+def _robot_mission_filter(
+    robot_id: str | None,
+    mission_id: str | None,
+    clauses: list[str] | None = None,
+    params: list[Any] | None = None,
+) -> tuple[str, list[Any]]:
+    """A WHERE condition (never empty) and its parameters: ``clauses`` plus the optional robot and mission."""
+    clauses, params = list(clauses or ["1 = 1"]), list(params or [])
+    for column, value in (("robot_id", robot_id), ("mission_id", mission_id)):
+        if value is not None:
+            clauses.append(f"{column} = ?")
+            params.append(value)
+    return " AND ".join(clauses), params
