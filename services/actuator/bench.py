@@ -422,10 +422,7 @@ def plot_runs(runs: dict[str, tuple[Run, Run]], terrain: str, track_m: float, ou
         ax.legend(loc="upper right", fontsize=8, ncol=5)
     fig.suptitle(f"Tracking of the planner-like profile on {terrain}")
     fig.tight_layout()
-    path = out / f"tracking_profile_{terrain}.png"
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    paths.append(path)
+    paths.append(_save(fig, out / f"tracking_profile_{terrain}.png"))
     fig, ax = plt.subplots(figsize=(9, 5))
     step_run = next(iter(runs.values()))[1]
     ax.plot(step_run.t_s, step_run.wheel_ref.mean(axis=1), "k--", lw=1.2, label="reference")
@@ -437,11 +434,17 @@ def plot_runs(runs: dict[str, tuple[Run, Run]], terrain: str, track_m: float, ou
     ax.legend()
     ax.set_title(f"Wheel-speed step on {terrain}")
     fig.tight_layout()
-    path = out / f"tracking_step_{terrain}.png"
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    paths.append(path)
+    paths.append(_save(fig, out / f"tracking_step_{terrain}.png"))
     return paths
 
 
 __all__ = ["MODES", "bench_tracking", "tune_pi", "planner_profile", "step_profile", "run_controller"]
+
+
+def _save(fig: Any, path: Path) -> Path:
+    """Write one figure as PNG and free it."""
+    import matplotlib.pyplot as plt
+
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path

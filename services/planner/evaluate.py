@@ -59,7 +59,8 @@ from shared.params import PlannerParams
 
 FloatArray = npt.NDArray[np.float64]
 
-METRIC_KEYS = (
+# The task metrics (the paper's figures), then how often each policy-side mechanism acted.
+TASK_METRIC_KEYS = (
     "success_rate",
     "position_rmse_m",
     "time_to_goal_s",
@@ -68,6 +69,9 @@ METRIC_KEYS = (
     "tv_omega_radps",
     "near_goal_osc_radps",
     "violations",
+)
+METRIC_KEYS = (
+    *TASK_METRIC_KEYS,
     "hysteresis_active_pct",
     "zero_lock_active_pct",
     "stop_governor_active_pct",

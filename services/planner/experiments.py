@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from services.planner.env import PolicySide, ZeroLock, profile_side, variant, variants_for
-from services.planner.evaluate import METRIC_KEYS, evaluate
+from services.planner.evaluate import METRIC_KEYS, TASK_METRIC_KEYS, evaluate
 from services.planner.policy import GreedyPolicy, load_policy
 from services.planner.trainer import train, train_plain
 from shared.params import Params, PlannerParams, load_params
@@ -70,16 +70,7 @@ def modes_for(p: PlannerParams) -> list[str]:
     return [m for m in EXECUTION_MODES if has or m not in GOVERNOR_MODES]
 
 
-TABLE_METRICS = (
-    "success_rate",
-    "position_rmse_m",
-    "time_to_goal_s",
-    "time_to_goal_ratio",
-    "heading_flips",
-    "tv_omega_radps",
-    "near_goal_osc_radps",
-    "violations",
-)
+TABLE_METRICS = TASK_METRIC_KEYS
 
 # Student t quantiles t_{0.975, df} for small df; beyond 30 the normal quantile is within 2%.
 _T975 = {
