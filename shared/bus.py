@@ -19,13 +19,14 @@ from collections import deque
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Any, Generic, TypeVar
+from pathlib import Path
+from typing import Any, BinaryIO, Generic, TypeVar
 
 import zenoh
 
 from shared.keys import Topic, alive_key, alive_pattern, key, parse_alive_key, parse_key
 from shared.messages import TOPIC_MODELS, Message, MessageError, decode, encode
-from shared.settings import BusSettings
+from shared.settings import BusSettings, RecordSettings
 
 log = logging.getLogger(__name__)
 
@@ -96,21 +97,86 @@ class _RateLimitedLog:
         log.warning("dropped message (%d so far): %s", count, text)
 
 
+class Recorder:
+    """A flight recorder at the source: appends what one process publishes to ``<dir>/<service>.jsonl``.
+
+    One line per message, ``{"topic": <name>, "msg": <the payload as sent>}``. Reading a stream back from
+    its publisher's record costs the stream nothing, where one more live subscriber costs every publish a
+    write to one more link; on the lockstep critical path that was measured at several percent of the
+    experiments' wall time (services/experiments/runner.py records poses, references and commands this
+    way). Buffered; :meth:`close` (called by :meth:`Bus.close`) flushes it.
+    """
+
+    def __init__(self, directory: Path, service: str, topics: frozenset[Topic] | None = None) -> None:
+        directory.mkdir(parents=True, exist_ok=True)
+        self.path = directory / f"{service}.jsonl"
+        self.topics = topics  # None: every topic
+        self._file: BinaryIO | None = None  # opened by the first write: no empty files
+        self._closed = False
+        self._lock = threading.Lock()
+
+    @classmethod
+    def from_settings(cls, settings: RecordSettings, service: str) -> Recorder | None:
+        if settings.directory is None:
+            return None
+        topics = frozenset(Topic(t) for t in settings.topics) or None
+        return cls(settings.directory, service, topics)
+
+    def wants(self, topic: Topic) -> bool:
+        return self.topics is None or topic in self.topics
+
+    def write(self, topic: Topic, payload: bytes) -> None:
+        with self._lock:
+            if self._closed:
+                return
+            if self._file is None:
+                self._file = self.path.open("ab")
+            self._file.write(b'{"topic":"' + topic.value.encode() + b'","msg":' + payload + b"}\n")
+
+    def close(self) -> None:
+        with self._lock:
+            self._closed = True
+            if self._file is not None:
+                self._file.close()
+                self._file = None
+
+
+def read_record(path: Path) -> Iterator[tuple[Topic, Message]]:
+    """The messages of a :class:`Recorder` file in the order they were published.
+
+    A line that does not parse (the last one of a process that was killed mid-write) is skipped.
+    """
+    with path.open("rb") as f:
+        for line in f:
+            try:
+                entry = json.loads(line)
+                topic = Topic(entry["topic"])
+                msg = TOPIC_MODELS[topic].model_validate(entry["msg"])
+            except (ValueError, KeyError, TypeError):
+                log.warning("%s: skipped a line that does not parse", path)
+                continue
+            yield topic, msg
+
+
 class TypedPublisher(Generic[M]):
     """Publishes one topic's messages; stamps ``seq`` from its own counter when the caller leaves it 0."""
 
-    def __init__(self, publisher: zenoh.Publisher, topic: Topic) -> None:
+    def __init__(self, publisher: zenoh.Publisher, topic: Topic, recorder: Recorder | None = None) -> None:
         self._publisher = publisher
         self.topic = topic
         self._seq = 0
         self._lock = threading.Lock()
+        self._recorder = recorder if recorder is not None and recorder.wants(topic) else None
 
     def put(self, msg: M) -> None:
         with self._lock:
             if msg.seq == 0:
                 msg = msg.model_copy(update={"seq": self._seq})
             self._seq += 1
-            self._publisher.put(encode(msg))
+            payload = encode(msg)
+            self._publisher.put(payload)
+            if self._recorder is not None:
+                self._recorder.write(self.topic, payload)
 
     def close(self) -> None:
         self._publisher.undeclare()
@@ -166,10 +232,13 @@ class Inbox:
 class Bus:
     """Typed publish/subscribe and liveliness for one robot over an open session."""
 
-    def __init__(self, session: zenoh.Session, robot_id: str, service: str) -> None:
+    def __init__(
+        self, session: zenoh.Session, robot_id: str, service: str, recorder: Recorder | None = None
+    ) -> None:
         self.session = session
         self.robot_id = robot_id
         self.service = service
+        self.recorder = recorder
         self._entities: list[Any] = []
         self._drops = _RateLimitedLog()
 
@@ -187,7 +256,7 @@ class Bus:
         pub = self.session.declare_publisher(
             key(robot_id or self.robot_id, topic), congestion_control=congestion, express=True
         )
-        typed: TypedPublisher[Any] = TypedPublisher(pub, topic)
+        typed: TypedPublisher[Any] = TypedPublisher(pub, topic, self.recorder)
         self._entities.append(pub)
         return typed
 
@@ -264,6 +333,8 @@ class Bus:
                 # Already gone with a closing session; nothing left to release.
                 pass
         self._entities.clear()
+        if self.recorder is not None:
+            self.recorder.close()
 
 
 class AliveSet:

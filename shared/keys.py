@@ -16,7 +16,8 @@ _ID_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 class Topic(StrEnum):
     """Bus topics. The message model of each is in :data:`shared.messages.TOPIC_MODELS`."""
 
-    WHEEL_STATE = "wheel_state"  # robot -> actuator, supervisor: measured wheel speeds, 100 Hz
+    WHEEL_STATE = "wheel_state"  # robot -> actuator: measured wheel speeds, 100 Hz
+    CLOCK = "clock"  # robot -> supervisor, experiments: robot time, once per camera frame (20 Hz)
     WHEEL_CMD = "wheel_cmd"  # actuator -> robot: drive commands + telemetry, 100 Hz
     TRUTH = "truth"  # robot -> localization stand-in, experiments: ground-truth pose, 20 Hz
     STEREO = "stereo"  # robot -> localization: stereo frames (raw bytes), 20 Hz

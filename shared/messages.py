@@ -80,6 +80,17 @@ class WheelCmd(Message):
         return self
 
 
+class Clock(Message):
+    """Robot time, once per camera frame (every ``ticks_per_frame`` control ticks).
+
+    The supervisor's clock: it runs on robot time even when no pose or reference comes (stale streams, a
+    lost process). A separate 20 Hz topic rather than the 100 Hz wheel state, of which only every fifth is
+    needed there: a real robot's driver publishes it next to its wheel states.
+    """
+
+    lockstep: bool = False
+
+
 # --- robot -> localization ------------------------------------------------------------------------
 
 
@@ -356,6 +367,7 @@ class Telemetry(Message):
 TOPIC_MODELS: dict[Topic, type[Message]] = {
     Topic.WHEEL_STATE: WheelState,
     Topic.WHEEL_CMD: WheelCmd,
+    Topic.CLOCK: Clock,
     Topic.TRUTH: Truth,
     Topic.POSE: Pose,
     Topic.REFERENCE: Reference,

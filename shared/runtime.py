@@ -11,7 +11,7 @@ from typing import Protocol
 
 import zenoh
 
-from shared.bus import Bus, open_session
+from shared.bus import Bus, Recorder, open_session
 from shared.settings import Settings
 
 
@@ -49,7 +49,7 @@ def serve(service: str, settings: Settings, build: Callable[[Bus], Runnable]) ->
     log = logging.getLogger(service)
     try:
         with open_session(settings.bus) as session:
-            bus = Bus(session, settings.robot_id, service)
+            bus = Bus(session, settings.robot_id, service, Recorder.from_settings(settings.record, service))
             try:
                 node = build(bus)
                 log.info("%s up for robot %s (%s clock)", service, settings.robot_id, settings.clock.mode)

@@ -19,6 +19,8 @@ at import time. The launcher hands its settings to child processes with :meth:`S
 | GOALREACH_SEED | seed (simulation and noise seed) | 0 |
 | GOALREACH_TERRAIN | terrain (simulated robot: asphalt, soft) | asphalt |
 | GOALREACH_LOG_LEVEL | log_level | INFO |
+| GOALREACH_RECORD_DIR | record.directory (services append what they publish to <dir>/<service>.jsonl) | off |
+| GOALREACH_RECORD_TOPICS | record.topics (comma-separated; empty: every topic) | (every topic) |
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
-from shared.keys import check_id
+from shared.keys import Topic, check_id
 
 ENV_PREFIX = "GOALREACH_"
 
@@ -64,6 +66,24 @@ class ClockSettings(BaseModel):
     )
 
 
+class RecordSettings(BaseModel):
+    """The flight recorder of :class:`shared.bus.Recorder`: off unless a directory is given."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    directory: Path | None = None
+    topics: list[str] = Field(default_factory=list, description="topic names; empty: every topic")
+
+    @field_validator("topics")
+    @classmethod
+    def _topics(cls, value: list[str]) -> list[str]:
+        known = {t.value for t in Topic}
+        unknown = [t for t in value if t not in known]
+        if unknown:
+            raise ValueError(f"unknown topics {', '.join(unknown)}")
+        return value
+
+
 class Settings(BaseModel):
     """Settings common to every goalreach process."""
 
@@ -76,6 +96,7 @@ class Settings(BaseModel):
     seed: int = Field(default=0, ge=0)
     terrain: Literal["asphalt", "soft"] = "asphalt"
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
+    record: RecordSettings = Field(default_factory=RecordSettings)
 
     @field_validator("robot_id")
     @classmethod
@@ -95,6 +116,7 @@ class Settings(BaseModel):
 
         bus: dict[str, object] = {}
         clock: dict[str, object] = {}
+        record: dict[str, object] = {}
         top: dict[str, object] = {}
         if (v := get("ZENOH_MODE")) is not None:
             bus["mode"] = v
@@ -114,6 +136,10 @@ class Settings(BaseModel):
             clock["speed"] = v
         if (v := get("LOCKSTEP_TIMEOUT_S")) is not None:
             clock["lockstep_timeout_s"] = v
+        if (v := get("RECORD_DIR")) is not None:
+            record["directory"] = v
+        if (v := get("RECORD_TOPICS")) is not None:
+            record["topics"] = split(v)
         for name, field in (
             ("ROBOT_ID", "robot_id"),
             ("PROFILE", "profile"),
@@ -124,7 +150,7 @@ class Settings(BaseModel):
             if (v := get(name)) is not None:
                 top[field] = v.upper() if field == "log_level" else v
         try:
-            return cls.model_validate({**top, "bus": bus, "clock": clock})
+            return cls.model_validate({**top, "bus": bus, "clock": clock, "record": record})
         except ValidationError as exc:
             first = exc.errors()[0]
             where = ".".join(str(p) for p in first.get("loc", ()))
@@ -149,13 +175,16 @@ class Settings(BaseModel):
         }
         if self.bus.config_file is not None:
             env["ZENOH_CONFIG"] = str(self.bus.config_file)
+        if self.record.directory is not None:
+            env["RECORD_DIR"] = str(self.record.directory)
+            env["RECORD_TOPICS"] = ",".join(self.record.topics)
         return {ENV_PREFIX + k: v for k, v in env.items()}
 
     def with_updates(self, **changes: object) -> Settings:
-        """A validated copy with top-level fields (or ``bus`` / ``clock`` dicts) replaced."""
+        """A validated copy with top-level fields (or ``bus`` / ``clock`` / ``record`` dicts) replaced."""
         data = self.model_dump()
         for name, value in changes.items():
-            if name in ("bus", "clock") and isinstance(value, Mapping):
+            if name in ("bus", "clock", "record") and isinstance(value, Mapping):
                 data[name] = {**data[name], **value}
             else:
                 data[name] = value

@@ -37,6 +37,7 @@ from shared.params import Params
 Array = npt.NDArray[np.float64]
 Mode = Literal["ff_fb", "ff_only", "fb_only"]
 MODES: tuple[Mode, ...] = ("ff_fb", "ff_only", "fb_only")
+FF_CACHE_SIZE = 8192  # distinct (v, omega) commands kept; a field run sees about 1,300
 
 
 class ActuatorError(ValueError):
@@ -94,6 +95,11 @@ class ActuatorCore:
         self.O_m: float | None = None
         self.v_filt: Array | None = None
         self._command: tuple[float, float] | None = None
+        # u_FF by exact (v, omega): the planner's references move on a lattice (accelerations from a grid
+        # times dt), so about two thirds of the changed commands of a field run were seen before
+        # (measured on the asphalt sequence), and one evaluation of the four maps is the costliest step on
+        # the lockstep critical path. Exact keys: a hit returns what evaluating would.
+        self._ff_cache: dict[tuple[float, float], Array] = {}
         self.ff_evaluations = 0
 
     def _feedforward(self, v_d: Array) -> Array:
@@ -114,8 +120,15 @@ class ActuatorCore:
         if key != self._command:
             self._command = key
             self.v_d = wheel_references(key[0], key[1], self.track_m)
-            self.u_ff = self._feedforward(self.v_d)
-            self.ff_evaluations += 1
+            cached = self._ff_cache.get(key)
+            if cached is None:
+                cached = self._feedforward(self.v_d)
+                cached.setflags(write=False)
+                if len(self._ff_cache) >= FF_CACHE_SIZE:
+                    self._ff_cache.clear()
+                self._ff_cache[key] = cached
+                self.ff_evaluations += 1
+            self.u_ff = cached
         self.E_m, self.O_m = float(E_m), float(O_m)
 
     def step(self, measured_mps: Sequence[float] | Array) -> ActuatorOutput:

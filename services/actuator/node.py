@@ -21,6 +21,13 @@ token is alive, the answer waits (at most half of ``lockstep_timeout_s`` of wall
 reaches the robot before the robot's own timeout) for a command stamped at or after that tick, so the
 reference derived from that frame is the one applied; otherwise it answers at once. Real-time: it answers
 at once with the latest command. Malformed messages never get here (the bus layer drops them).
+
+Threads: wheel states and commands are handled in the Zenoh callbacks themselves, under one lock, and the
+answer is published from there: a hand-off to a worker thread cost a thread wake-up on every tick of the
+100 Hz loop, the largest part of the actuator's share of a lockstep tick after the transport itself. A
+callback never blocks: a frame-tick state that must wait for its command is parked, and the command's
+callback (or the supervisor's liveliness going away) answers it. The worker thread (``run``) only enforces
+the wait's timeout.
 """
 
 from __future__ import annotations
@@ -28,11 +35,10 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections import deque
 from dataclasses import dataclass
 
 from services.actuator.core import ActuatorCore, ActuatorOutput
-from shared.bus import AliveSet, Bus, Inbox, Received
+from shared.bus import AliveSet, Bus, Received
 from shared.geometry import sides_to_body
 from shared.keys import Topic
 from shared.messages import ActuatorTelemetry, Command, Telemetry, WheelCmd, WheelState
@@ -64,44 +70,73 @@ class ActuatorNode:
         self.settings = settings
         self.core = core
         self.frame_period_s = core.params.supervisor.T_s
-        self.inbox = Inbox()
         self.alive = AliveSet()
         self.stats = ActuatorNodeStats()
         self.command: Command | None = None
-        self._deferred: deque[Received] = deque()
+        self._lock = threading.Condition(threading.Lock())
+        self._closed = False
+        # A frame-tick wheel state waiting for its command, and the wall time it stops waiting.
+        self._parked: WheelState | None = None
+        self._parked_until = 0.0
         self._pub_cmd = bus.publisher(Topic.WHEEL_CMD)
         self._pub_telemetry = bus.publisher(Topic.TELEMETRY)
-        bus.subscribe_into(self.inbox, Topic.COMMAND, Topic.WHEEL_STATE)
+        bus.subscribe(Topic.COMMAND, self._on_message)
+        bus.subscribe(Topic.WHEEL_STATE, self._on_message)
         bus.watch_alive(self._on_alive)
         bus.declare_alive()
 
     def _on_alive(self, robot_id: str, service: str, alive: bool) -> None:
         self.alive.update(robot_id, service, alive)
-        # Wake a lockstep wait so it notices a supervisor that went away.
-        self.inbox.push(None)
+        with self._lock:
+            # A parked state stops waiting for a supervisor that went away.
+            if self._parked is not None and not self._supervisor_alive():
+                self._release_parked()
 
     def _supervisor_alive(self) -> bool:
         return self.alive.is_alive(self.bus.robot_id, "supervisor")
 
-    # -- message handling --------------------------------------------------------------------------
+    # -- message handling (Zenoh callback threads, under the lock) --------------------------------------
+
+    def _on_message(self, item: Received) -> None:
+        with self._lock:
+            if not self._closed:
+                self.handle(item)
+
+    def handle(self, item: Received) -> None:
+        """Apply one message (a command, or a wheel state to answer); the caller holds the lock."""
+        msg = item.msg
+        if isinstance(msg, Command):
+            self._apply_command(msg)
+            parked = self._parked
+            if parked is not None and msg.stamp_s >= parked.stamp_s - STAMP_TOL_S:
+                self._parked = None
+                self._answer(parked)
+        elif isinstance(msg, WheelState):
+            if self._parked is not None:
+                # The robot moved on without our answer (its own timeout): answer the parked state late
+                # rather than never, with the latest command.
+                self.stats.lockstep_timeouts += 1
+                self._release_parked()
+            if self._needs_fresh_command(msg):
+                self.stats.lockstep_waits += 1
+                self._parked = msg
+                # Half the robot's own lockstep timeout: a late answer still reaches the robot before it
+                # gives up on this tick, so a silent supervisor slows time down instead of desynchronizing
+                # it.
+                self._parked_until = time.monotonic() + 0.5 * self.settings.clock.lockstep_timeout_s
+                self._lock.notify()
+            else:
+                self._answer(msg)
 
     def _apply_command(self, cmd: Command) -> None:
         self.command = cmd
         self.stats.commands += 1
         self.core.set_command(cmd.v_mps, cmd.omega_radps, cmd.E_m, cmd.O_m)
 
-    def handle(self, item: Received | None, stop: threading.Event) -> None:
-        """Apply one inbox item (a command, or a wheel state to answer)."""
-        if item is None:
-            return
-        if isinstance(item.msg, Command):
-            self._apply_command(item.msg)
-        elif isinstance(item.msg, WheelState):
-            self._answer(item.msg, stop)
-            while self._deferred and not stop.is_set():
-                deferred = self._deferred.popleft()
-                if isinstance(deferred.msg, WheelState):
-                    self._answer(deferred.msg, stop)
+    def _release_parked(self) -> None:
+        parked, self._parked = self._parked, None
+        if parked is not None:
+            self._answer(parked)
 
     def _needs_fresh_command(self, state: WheelState) -> bool:
         lockstep = state.lockstep or self.settings.clock.mode == "lockstep"
@@ -111,35 +146,10 @@ class ActuatorNode:
             return False
         return self._supervisor_alive()
 
-    def _wait_for_command(self, tick_s: float, stop: threading.Event) -> None:
-        """Lockstep: take commands until one answers the frame at ``tick_s`` (or the timeout)."""
-        self.stats.lockstep_waits += 1
-        # Half the robot's own lockstep timeout: a late answer still reaches the robot before it gives up
-        # on this tick, so a silent supervisor slows time down instead of desynchronizing it.
-        deadline = time.monotonic() + 0.5 * self.settings.clock.lockstep_timeout_s
-        while not stop.is_set():
-            if self.command is not None and self.command.stamp_s >= tick_s - STAMP_TOL_S:
-                return
-            if not self._supervisor_alive():
-                return
-            left = deadline - time.monotonic()
-            if left <= 0:
-                self.stats.lockstep_timeouts += 1
-                log.warning("lockstep: no command for the frame at %.2f s within the timeout", tick_s)
-                return
-            item = self.inbox.get(left)
-            if item is None:
-                continue
-            if isinstance(item.msg, Command):
-                self._apply_command(item.msg)
-            else:
-                self._deferred.append(item)
-
-    def _answer(self, state: WheelState, stop: threading.Event) -> None:
-        if self._needs_fresh_command(state):
-            self._wait_for_command(state.stamp_s, stop)
+    def _answer(self, state: WheelState) -> None:
         out = self.core.step(state.wheel_speed_mps)
         self._publish(state, out)
+        self._lock.notify()  # run() may be counting ticks
 
     def _publish(self, state: WheelState, out: ActuatorOutput) -> None:
         u = [float(x) for x in out.u]
@@ -176,7 +186,23 @@ class ActuatorNode:
     # -- main loop ---------------------------------------------------------------------------------
 
     def run(self, stop: threading.Event, max_ticks: int | None = None) -> ActuatorNodeStats:
-        """Answer wheel states until ``stop`` is set (or ``max_ticks`` have been answered)."""
-        while not stop.is_set() and (max_ticks is None or self.stats.ticks < max_ticks):
-            self.handle(self.inbox.get(0.2), stop)
+        """Enforce the lockstep wait's timeout until ``stop`` is set (or ``max_ticks`` were answered)."""
+        with self._lock:
+            try:
+                while not stop.is_set() and (max_ticks is None or self.stats.ticks < max_ticks):
+                    wait_s = 0.2
+                    if self._parked is not None:
+                        left = self._parked_until - time.monotonic()
+                        if left <= 0:
+                            self.stats.lockstep_timeouts += 1
+                            log.warning(
+                                "lockstep: no command for the frame at %.2f s within the timeout",
+                                self._parked.stamp_s,
+                            )
+                            self._release_parked()
+                            continue
+                        wait_s = min(wait_s, left)
+                    self._lock.wait(wait_s)
+            finally:
+                self._closed = True
         return self.stats

@@ -4,8 +4,11 @@ The runner starts a Zenoh router on a free loopback port and the robot, localiza
 supervisor services (lockstep clock, peer mode so the processes talk over direct links after meeting at the
 router). This process plays the mission role: it hands the supervisor the goal sequence and arms the fault
 (the target service fires it on arrival at the chosen goal, in robot time), then holds the ``mission``
-liveliness token, which starts robot time. It records goal events, transitions, fault events, poses, ground
-truth and commands, and stops when the mission completes, the robot rests at the safe site, or a limit hits.
+liveliness token, which starts robot time. It follows goal events, transitions, fault events and the robot's
+clock live, and stops when the mission completes, the robot rests at the safe site, or a limit hits. Poses,
+ground truth, references and commands come from the services' own flight records (``<out>/record``,
+:class:`shared.bus.Recorder`) once the run is over: a live subscriber on those 20 Hz streams put one more
+link write on every hop of the lockstep critical path (measured: about 7 % of the wall time).
 """
 
 from __future__ import annotations
@@ -20,9 +23,10 @@ from typing import Any
 
 from services.launcher import ProcessGroup, start_stack
 from services.robot.bench import free_port
-from shared.bus import AliveSet, Bus, Received, open_session
+from shared.bus import AliveSet, Bus, Received, open_session, read_record
 from shared.keys import Topic
 from shared.messages import (
+    Clock,
     Command,
     Fault,
     FaultEvent,
@@ -45,6 +49,8 @@ STACK = ("robot", "localization", "planner", "actuator", "supervisor")
 END_REASONS = {"mission_complete", "safe_site_reached", "holding"}
 # With a fault armed, a completed mission is watched this long (robot time) for the fault's brake.
 FAULT_WATCH_S = 10.0
+# The streams read back from the services' flight records after the run.
+RECORDED = (Topic.POSE, Topic.TRUTH, Topic.REFERENCE, Topic.COMMAND)
 
 
 class ExperimentError(RuntimeError):
@@ -79,6 +85,7 @@ class Record:
     truths: list[Truth] = field(default_factory=list)
     commands: list[Command] = field(default_factory=list)
     references: list[Reference] = field(default_factory=list)
+    clock_s: float = 0.0  # the robot's latest time
     done: threading.Event = field(default_factory=threading.Event)
     lock: threading.Lock = field(default_factory=threading.Lock)
     expect_fault: bool = False
@@ -98,19 +105,29 @@ class Record:
                     self.done.set()
             elif isinstance(msg, FaultEvent):
                 self.fault_events.append(msg)
-            elif isinstance(msg, Pose):
-                self.poses.append(msg)
-            elif isinstance(msg, Truth):
-                self.truths.append(msg)
+            elif isinstance(msg, Clock):
+                self.clock_s = max(self.clock_s, msg.stamp_s)
                 done_at = self.completed_at_s
                 watched = done_at is not None and msg.stamp_s > done_at + FAULT_WATCH_S
                 # After a brake the run ends with the safe return (END_REASONS), however long it takes.
                 if watched and not any(t.to_mode == Mode.BRAKE for t in self.transitions):
                     self.done.set()
-            elif isinstance(msg, Command):
-                self.commands.append(msg)
-            elif isinstance(msg, Reference):
-                self.references.append(msg)
+
+    def load_streams(self, directory: Path) -> None:
+        """Poses, truth, references and commands from the services' flight records, in publish order."""
+        streams: dict[type, list[Any]] = {
+            Pose: self.poses,
+            Truth: self.truths,
+            Reference: self.references,
+            Command: self.commands,
+        }
+        for path in sorted(directory.glob("*.jsonl")):
+            for _topic, msg in read_record(path):
+                target = streams.get(type(msg))
+                if target is not None:
+                    target.append(msg)
+        for stream in streams.values():
+            stream.sort(key=lambda m: m.stamp_s)
 
 
 def run_experiment(spec: Spec) -> dict[str, Any]:
@@ -122,6 +139,9 @@ def run_experiment(spec: Spec) -> dict[str, Any]:
     out_dir = spec.out_dir or Path("runs") / f"experiment-{spec.terrain}-seed{spec.seed}"
     out_dir.mkdir(parents=True, exist_ok=True)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
+    record_dir = out_dir / "record"
+    for stale in record_dir.glob("*.jsonl"):  # the recorders append; a reused directory starts empty
+        stale.unlink()
     settings = Settings().with_updates(
         bus={"mode": spec.zenoh_mode, "connect": [endpoint]},
         clock={"mode": "lockstep", "lockstep_timeout_s": 2.0},
@@ -129,6 +149,7 @@ def run_experiment(spec: Spec) -> dict[str, Any]:
         seed=spec.seed,
         profile=spec.profile,
         log_level="INFO",
+        record={"directory": str(record_dir), "topics": [t.value for t in RECORDED]},
     )
     wait_for = ",".join((*STACK[1:], "mission"))
     group = ProcessGroup()
@@ -151,10 +172,7 @@ def run_experiment(spec: Spec) -> dict[str, Any]:
             bus.subscribe(Topic.GOAL_EVENT, record.on_message)
             bus.subscribe(Topic.TRANSITION, record.on_message)
             bus.subscribe(Topic.FAULT_EVENT, record.on_message)
-            bus.subscribe(Topic.POSE, record.on_message)
-            bus.subscribe(Topic.TRUTH, record.on_message)
-            bus.subscribe(Topic.COMMAND, record.on_message)
-            bus.subscribe(Topic.REFERENCE, record.on_message)
+            bus.subscribe(Topic.CLOCK, record.on_message)
             alive = AliveSet()
             bus.watch_alive(alive.update)
             if not alive.wait_for(settings.robot_id, set(STACK), 60.0):
@@ -188,7 +206,7 @@ def run_experiment(spec: Spec) -> dict[str, Any]:
             deadline = started + spec.wall_timeout_s
             while not record.done.wait(0.5):
                 now = time.monotonic()
-                last = record.truths[-1].stamp_s if record.truths else 0.0
+                last = record.clock_s
                 if now > deadline or last > max_robot_s:
                     log.warning(
                         "experiment stopped at the limit (robot %.1f s, wall %.1f s)", last, now - started
@@ -202,6 +220,7 @@ def run_experiment(spec: Spec) -> dict[str, Any]:
             bus.close()
     finally:
         group.stop()
+    record.load_streams(record_dir)
     result = summarize(spec, record, wall_s, mission_id)
     result["out_dir"] = str(out_dir)
     try:

@@ -12,6 +12,8 @@ Contract
 | goalreach/<id>/alive/localization | token | | while running |
 
 One pose is published for every frame, valid or not, so a lockstep chain never waits on a lost track.
+Messages are handled in the Zenoh callbacks under one lock and the pose is published from there: a frame
+starts the lockstep critical path, where a hand-off to a worker thread cost a thread wake-up per frame.
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ import logging
 import threading
 
 from services.localization.core import PoseStandin
-from shared.bus import Bus, Inbox, Received
+from shared.bus import Bus, Received
 from shared.faults import FaultSchedule
 from shared.keys import Topic
 from shared.messages import POSE_FAULTS, Fault, FaultEvent, GoalEvent, GoalStatus, Pose, Truth
@@ -34,11 +36,18 @@ class LocalizationNode:
         self.bus = bus
         self.standin = standin
         self.faults = FaultSchedule(POSE_FAULTS)
-        self.inbox = Inbox()
+        self._lock = threading.Lock()
+        self._closed = False
         self._pub_pose = bus.publisher(Topic.POSE)
         self._pub_event = bus.publisher(Topic.FAULT_EVENT)
-        bus.subscribe_into(self.inbox, Topic.TRUTH, Topic.FAULT, Topic.GOAL_EVENT)
+        for topic in (Topic.TRUTH, Topic.FAULT, Topic.GOAL_EVENT):
+            bus.subscribe(topic, self._on_message)
         bus.declare_alive()
+
+    def _on_message(self, item: Received) -> None:
+        with self._lock:
+            if not self._closed:
+                self.handle(item)
 
     def handle(self, item: Received) -> None:
         msg = item.msg
@@ -84,7 +93,8 @@ class LocalizationNode:
         )
 
     def run(self, stop: threading.Event) -> None:
-        while not stop.is_set():
-            item = self.inbox.get(0.2)
-            if item is not None:
-                self.handle(item)
+        """The callbacks do the work; hold the service up until ``stop``."""
+        while not stop.wait(0.5):  # a bounded wait, so the signal handler that sets ``stop`` always runs
+            pass
+        with self._lock:
+            self._closed = True

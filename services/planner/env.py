@@ -21,6 +21,7 @@ brakes v at the admissible deceleration and omega to zero within the angular-acc
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 from enum import StrEnum
@@ -152,11 +153,17 @@ def make_bins(p: PlannerParams) -> Bins:
 # --- action grid (eq. 4) --------------------------------------------------------------------------
 
 
+@functools.lru_cache(maxsize=64)
 def _levels(lo: float, hi: float, step: float) -> FloatArray:
+    # Cached: the governors ask for the same two grids several times per decision, and the planner
+    # service decides one state at a time, where building them cost a fifth of a step. Read-only, since
+    # every caller shares the one array.
     n = round((hi - lo) / step)
     if n < 1 or not math.isclose(lo + n * step, hi, rel_tol=1e-9, abs_tol=1e-12):
         raise PlannerError(f"acceleration grid step {step} does not divide [{lo}, {hi}]")
-    return np.round(lo + step * np.arange(n + 1), 12)
+    levels = np.round(lo + step * np.arange(n + 1), 12)
+    levels.setflags(write=False)
+    return levels
 
 
 @dataclass(frozen=True, eq=False)
@@ -320,14 +327,14 @@ def stop_admissible(d: Any, e: Any, v: Any, p: PlannerParams) -> BoolArray:
         to_disk = along - np.sqrt(np.maximum(r * r - lateral * lateral, 0.0))
         budget = np.where(enters, np.minimum(budget, to_disk), budget)
         engaged = engaged | enters
-    ok = np.ones((len(d), len(levels)), dtype=bool)
     if not engaged.any():
-        return ok
+        return np.ones((len(d), len(levels)), dtype=bool)
     budget = budget + 1e-12
     dv = -p.a_v_min_mps2 * p.dt_s
-    for j, level in enumerate(levels):
-        v1 = np.clip(v + level * p.dt_s, p.v_min_mps, p.v_max_mps)
-        ok[:, j] = ~engaged | (brake_distance(v1, dv, p.dt_s) <= budget)
+    # All levels at once (rows: environments, columns: levels); elementwise, so the same numbers as one
+    # level at a time.
+    v1 = np.clip(v[:, None] + levels[None, :] * p.dt_s, p.v_min_mps, p.v_max_mps)
+    ok = ~engaged[:, None] | (brake_distance(v1, dv, p.dt_s) <= budget[:, None])
     ok[:, 0] |= ~ok.any(axis=1)  # nothing keeps the rest point short: brake as hard as allowed
     return ok
 
@@ -363,11 +370,9 @@ def turn_admissible(d: Any, e: Any, w: Any, p: PlannerParams) -> BoolArray:
     dw = p.a_omega_max_radps2 * p.dt_s
     room = np.abs(e) - p.turn_pad_rad + 1e-12
     u_floor = np.minimum(0.0, s * w + dw) - 1e-12
-    ok = np.empty((len(d), len(levels)), dtype=bool)
-    for j, level in enumerate(levels):
-        u1 = s * np.clip(w + level * p.dt_s, p.omega_min_radps, p.omega_max_radps)
-        no_overshoot = (u1 <= 1e-12) | (brake_distance(u1, dw, p.dt_s) <= room)
-        ok[:, j] = no_overshoot & (u1 >= u_floor)
+    u1 = s[:, None] * np.clip(w[:, None] + levels[None, :] * p.dt_s, p.omega_min_radps, p.omega_max_radps)
+    no_overshoot = (u1 <= 1e-12) | (brake_distance(u1, dw, p.dt_s) <= room[:, None])
+    ok = no_overshoot & (u1 >= u_floor[:, None])
     brake_hardest = np.where(s * w > 0, 0, len(levels) - 1)  # -a_max when turning toward s > 0
     brake_hardest = np.where(s < 0, len(levels) - 1 - brake_hardest, brake_hardest)
     none = ~ok.any(axis=1)
@@ -464,11 +469,16 @@ def _enforce(value: FloatArray, levels: FloatArray, ok: BoolArray, downward: boo
     return np.asarray(levels[gap.argmin(axis=1)], dtype=np.float64)
 
 
-def stop_governor(a_v: Any, d: Any, e: Any, v: Any, p: PlannerParams) -> tuple[FloatArray, BoolArray]:
-    """Enforce :func:`stop_admissible` on a_v: the largest admissible level at most the given one."""
+def stop_governor(
+    a_v: Any, d: Any, e: Any, v: Any, p: PlannerParams, ok: BoolArray | None = None
+) -> tuple[FloatArray, BoolArray]:
+    """Enforce :func:`stop_admissible` on a_v: the largest admissible level at most the given one.
+
+    ``ok``: that mask when the caller already has it for these (d, e, v)."""
     a_v = np.atleast_1d(np.asarray(a_v, dtype=np.float64))
     levels = _levels(p.a_v_min_mps2, p.a_v_max_mps2, p.da_v_mps2)
-    ok = stop_admissible(d, e, v, p)
+    if ok is None:
+        ok = stop_admissible(d, e, v, p)
     if ok.all():
         return a_v, np.zeros(a_v.shape, dtype=bool)
     on_grid = np.abs(a_v[:, None] - levels[None, :]) < 1e-12
@@ -477,15 +487,18 @@ def stop_governor(a_v: Any, d: Any, e: Any, v: Any, p: PlannerParams) -> tuple[F
     return a_exec, a_exec != a_v
 
 
-def turn_governor(a_w: Any, d: Any, e: Any, w: Any, p: PlannerParams) -> tuple[FloatArray, BoolArray]:
+def turn_governor(
+    a_w: Any, d: Any, e: Any, w: Any, p: PlannerParams, ok: BoolArray | None = None
+) -> tuple[FloatArray, BoolArray]:
     """Enforce :func:`turn_admissible` on a_omega: the admissible level closest to the given one; in the
-    line hold, the exact bounded braking -sat(omega / dt)."""
+    line hold, the exact bounded braking -sat(omega / dt). ``ok``: that mask, if already computed."""
     a_w = np.atleast_1d(np.asarray(a_w, dtype=np.float64))
     d = np.atleast_1d(np.asarray(d, dtype=np.float64))
     e = np.atleast_1d(np.asarray(e, dtype=np.float64))
     w = np.atleast_1d(np.asarray(w, dtype=np.float64))
     levels = _levels(p.a_omega_min_radps2, p.a_omega_max_radps2, p.da_omega_radps2)
-    ok = turn_admissible(d, e, w, p)
+    if ok is None:
+        ok = turn_admissible(d, e, w, p)
     on_grid = np.abs(a_w[:, None] - levels[None, :]) < 1e-12
     fine = (on_grid & ok).any(axis=1)
     a_exec = np.where(fine, a_w, _enforce(a_w, levels, ok, downward=False))
@@ -504,13 +517,15 @@ def apply_policy_side(
     *,
     a_v: Any = None,
     v: Any = None,
+    adm: Admissible | None = None,
 ) -> SideResult:
     """Hysteresis (a_omega = 0 when |e_t| < e_db and |omega_t| < omega_db), the turn governor, then
     zero-lock on a_omega; the stopping governor on a_v (``a_v`` and ``v`` are needed for it).
 
     A mechanism is *active* on a step when its condition holds and it changed what the raw greedy action
     would have done (what tables 7 and 8 count); a later mechanism takes the earlier one's output as its
-    input.
+    input. ``adm``: :func:`admissible` of the same (d, e, v, w), when the caller has computed it already
+    (the governors then reuse its masks instead of computing them again).
     """
     a_w = np.asarray(a_w, dtype=np.float64)
     abs_e = np.abs(e)
@@ -527,10 +542,10 @@ def apply_policy_side(
         raise PlannerError("the governors need a_v and v")
     turn_active = none
     if side.turn_governor:
-        a_w, turn_active = turn_governor(a_w, d, e, w, p)
+        a_w, turn_active = turn_governor(a_w, d, e, w, p, None if adm is None else adm.a_w_ok)
     stop_active = none
     if side.stop_governor:
-        a_v_out, stop_active = stop_governor(a_v_out, d, e, v, p)
+        a_v_out, stop_active = stop_governor(a_v_out, d, e, v, p, None if adm is None else adm.a_v_ok)
     omega_zero = np.zeros(a_w.shape, dtype=bool)
     if side.zero_lock is ZeroLock.OFF:
         lock_active = np.zeros(a_w.shape, dtype=bool)
@@ -552,7 +567,8 @@ def apply_policy_side(
         idle = (v_arr == 0.0) & (w == 0.0) & (a_v_out <= 0.0) & (w_next == 0.0)
         if idle.any():
             levels = _levels(p.a_v_min_mps2, p.a_v_max_mps2, p.da_v_mps2)
-            ok = stop_admissible(d, e, v_arr, p) & (levels > 0.0)[None, :]
+            ok_v = stop_admissible(d, e, v_arr, p) if adm is None else adm.a_v_ok
+            ok = ok_v & (levels > 0.0)[None, :]
             start = idle & ok.any(axis=1)
             a_v_out = np.where(start, levels[ok.argmax(axis=1)], a_v_out)
             stop_active = stop_active | start

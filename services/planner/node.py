@@ -26,6 +26,11 @@ Behaviour (the pure part is :class:`~services.planner.policy.PlannerCore`):
 Clock: in lockstep the planner answers the pose of stamp t only once it holds a supervisor state with stamp
 >= t - 0.05 s (waiting at most ``lockstep_timeout_s`` wall seconds, and only while the supervisor's token is
 present), so every run acts on the same supervisor decision; in real time it uses the latest one.
+
+Threads: messages are handled in the Zenoh callbacks, under one lock, and a pose that can be answered is
+answered (and the reference published) right there; a pose that must wait for the supervisor is queued and
+answered by the callback of the state it waits for. The worker thread (``run``) only enforces the wait's
+timeout. (A hand-off to a worker thread cost a thread wake-up per pose on the lockstep critical path.)
 """
 
 from __future__ import annotations
@@ -40,7 +45,7 @@ from dataclasses import dataclass
 from pydantic import ValidationError
 
 from services.planner.policy import Goal, PlannerCore, PlannerOutput
-from shared.bus import AliveSet, Bus, Inbox, Received
+from shared.bus import AliveSet, Bus, Received
 from shared.keys import Topic
 from shared.messages import ActiveGoal, GoalEvent, GoalStatus, Mode, Point, Pose, Reference, SupervisorState
 from shared.settings import Settings
@@ -68,20 +73,31 @@ class PlannerNode:
         self.settings = settings
         self.core = core
         self.lockstep = settings.clock.mode == "lockstep"
-        self.inbox = Inbox()
         self.alive = AliveSet()
         self.stats = PlannerNodeStats()
         self.supervisor: SupervisorState | None = None
+        self._lock = threading.Condition(threading.Lock())
+        self._closed = False
         self._pending: deque[Pose] = deque()
+        self._head_deadline: float | None = None  # when the oldest queued pose stops waiting
         self._pub_reference = bus.publisher(Topic.REFERENCE)
         self._pub_event = bus.publisher(Topic.GOAL_EVENT)
-        bus.subscribe_into(self.inbox, Topic.POSE, Topic.ACTIVE_GOAL, Topic.SUPERVISOR)
+        for topic in (Topic.POSE, Topic.ACTIVE_GOAL, Topic.SUPERVISOR):
+            bus.subscribe(topic, self._on_message)
         bus.watch_alive(self._on_alive)
         bus.declare_alive()
 
     def _on_alive(self, robot_id: str, service: str, alive: bool) -> None:
         self.alive.update(robot_id, service, alive)
-        self.inbox.push(None)  # wake a lockstep wait that may now give up
+        with self._lock:
+            if not self._closed:
+                self._serve()  # queued poses stop waiting for a supervisor that went away
+
+    def _on_message(self, item: Received) -> None:
+        with self._lock:
+            if not self._closed:
+                self._take(item)
+                self._serve()
 
     # -- inputs ------------------------------------------------------------------------------------
 
@@ -117,22 +133,23 @@ class PlannerNode:
         sup = self.supervisor
         return sup is not None and sup.stamp_s >= stamp_s - SUPERVISOR_LAG_S - STAMP_EPS_S
 
-    def _await_supervisor(self, stamp_s: float, stop: threading.Event) -> None:
-        """Lockstep: take inputs until the supervisor state for this stamp is in, or give up."""
-        if self._supervisor_ready(stamp_s) or not self.alive.is_alive(self.bus.robot_id, "supervisor"):
-            return
-        self.stats.lockstep_waits += 1
-        deadline = time.monotonic() + self.settings.clock.lockstep_timeout_s
-        while not stop.is_set():
-            if self._supervisor_ready(stamp_s) or not self.alive.is_alive(self.bus.robot_id, "supervisor"):
+    def _serve(self) -> None:
+        """Answer queued poses in order while they may be answered (the caller holds the lock)."""
+        while self._pending:
+            pose = self._pending[0]
+            if self.lockstep and not self._may_answer(pose.stamp_s):
+                if self._head_deadline is None:
+                    self.stats.lockstep_waits += 1
+                    self._head_deadline = time.monotonic() + self.settings.clock.lockstep_timeout_s
+                    self._lock.notify()
                 return
-            left = deadline - time.monotonic()
-            if left <= 0:
-                self.stats.lockstep_timeouts += 1
-                log.warning("lockstep: no supervisor state for t = %.2f s after %.1f s; answering anyway",
-                            stamp_s, self.settings.clock.lockstep_timeout_s)  # fmt: skip
-                return
-            self._take(self.inbox.get(left))
+            self._pending.popleft()
+            self._head_deadline = None
+            self._answer(pose)
+
+    def _may_answer(self, stamp_s: float) -> bool:
+        """Lockstep: the supervisor state for this stamp is in, or no supervisor is there to send it."""
+        return self._supervisor_ready(stamp_s) or not self.alive.is_alive(self.bus.robot_id, "supervisor")
 
     # -- outputs -----------------------------------------------------------------------------------
 
@@ -190,18 +207,25 @@ class PlannerNode:
     # -- main loop ---------------------------------------------------------------------------------
 
     def run(self, stop: threading.Event) -> PlannerNodeStats:
-        while not stop.is_set():
-            self._take(self.inbox.get(0.1))
-            while self._pending and not stop.is_set():
-                pose = self._pending.popleft()
-                if self.lockstep:
-                    self._await_supervisor(pose.stamp_s, stop)
-                else:
-                    # Real time: act on the latest of everything already received.
-                    while (item := self.inbox.get(0.0)) is not None:
-                        if isinstance(item.msg, Pose):
-                            self._pending.append(item.msg)
-                        else:
-                            self._take(item)
-                self._answer(pose)
+        """Enforce the lockstep wait's timeout until ``stop`` is set."""
+        with self._lock:
+            try:
+                while not stop.is_set():
+                    deadline = self._head_deadline
+                    if deadline is not None and self._pending and time.monotonic() >= deadline:
+                        pose = self._pending.popleft()
+                        self._head_deadline = None
+                        self.stats.lockstep_timeouts += 1
+                        log.warning(
+                            "lockstep: no supervisor state for t = %.2f s after %.1f s; answering anyway",
+                            pose.stamp_s,
+                            self.settings.clock.lockstep_timeout_s,
+                        )
+                        self._answer(pose)
+                        self._serve()
+                        continue
+                    left = 0.1 if deadline is None else max(0.0, min(0.1, deadline - time.monotonic()))
+                    self._lock.wait(left)
+            finally:
+                self._closed = True
         return self.stats

@@ -38,6 +38,7 @@ from services.planner.env import (
     make_bins,
     profile_side,
 )
+from services.planner.scalar import ScalarPolicy
 from shared.params import Params, PlannerParams, load_params
 
 FloatArray = npt.NDArray[np.float64]
@@ -104,7 +105,7 @@ class GreedyPolicy:
             turn_active = changed & ~adm.a_w_ok[k, i_w]
             stop_active = changed & ~turn_active
         a_v_raw, a_w_raw = self.actions.accelerations(chosen)
-        side = apply_policy_side(a_w_raw, d, e, w, p, self.side, a_v=a_v_raw, v=v)
+        side = apply_policy_side(a_w_raw, d, e, w, p, self.side, a_v=a_v_raw, v=v, adm=adm)
         stop_active = stop_active | side.stop_governor_active
         turn_active = turn_active | side.turn_governor_active
         a_w_exec = np.where(side.omega_zero, -np.asarray(w, dtype=np.float64) / p.dt_s, side.a_w)
@@ -291,6 +292,7 @@ class PlannerCore:
 
     def __init__(self, policy: GreedyPolicy) -> None:
         self.policy = policy
+        self._scalar = ScalarPolicy(policy)
         self.p = policy.params
         self.goal: Goal | None = None
         self.v = 0.0
@@ -342,13 +344,15 @@ class PlannerCore:
         if hold:
             self._brake()
             return PlannerOutput(self.v, self.w, True, d, e)
-        dec = self.policy.decide(np.array([d]), np.array([e]), np.array([self.v]), np.array([self.w]))
+        # One state: the scalar port of GreedyPolicy.decide (identical decisions, tested), several times
+        # faster than the array path on a batch of one.
+        dec = self._scalar.decide(d, e, self.v, self.w)
         p = self.p
-        v1 = min(max(self.v + float(dec.a_v[0]) * p.dt_s, p.v_min_mps), p.v_max_mps)
+        v1 = min(max(self.v + dec.a_v * p.dt_s, p.v_min_mps), p.v_max_mps)
         w1 = (
             0.0
-            if dec.omega_zero[0]
-            else min(max(self.w + float(dec.a_w[0]) * p.dt_s, p.omega_min_radps), p.omega_max_radps)
+            if dec.omega_zero
+            else min(max(self.w + dec.a_w * p.dt_s, p.omega_min_radps), p.omega_max_radps)
         )
         self.v, self.w = v1, w1
         return PlannerOutput(
@@ -357,9 +361,9 @@ class PlannerCore:
             True,
             d,
             e,
-            state_index=int(dec.state[0]),
-            action_raw=int(dec.action_raw[0]),
-            action_exec=int(dec.action_exec[0]),
-            hysteresis_active=bool(dec.hysteresis_active[0]),
-            zero_lock_active=bool(dec.zero_lock_active[0]),
+            state_index=dec.state,
+            action_raw=dec.action_raw,
+            action_exec=dec.action_exec,
+            hysteresis_active=dec.hysteresis_active,
+            zero_lock_active=dec.zero_lock_active,
         )

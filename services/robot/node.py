@@ -6,6 +6,7 @@ Contract
 |---|---|---|---|
 | goalreach/<id>/wheel_state | out | WheelState | every control tick (100 Hz robot time) |
 | goalreach/<id>/truth | out | Truth | every frame tick (20 Hz robot time) |
+| goalreach/<id>/clock | out | Clock | every frame tick, after the wheel state |
 | goalreach/<id>/fault_event | out | FaultEvent | when a wheel fault is armed, applied or cleared |
 | goalreach/<id>/wheel_cmd | in | WheelCmd | answers wheel_state |
 | goalreach/<id>/fault | in | Fault | wheel_stuck, wheel_power_loss, clear |
@@ -16,6 +17,11 @@ Real-time: the robot advances one tick every ``control_dt / speed`` wall seconds
 Lockstep: it publishes the state of tick k and advances only when the wheel command answering tick k has
 arrived, or after ``lockstep_timeout_s`` of wall time (a dead controller cannot freeze time; the watchdog
 then brakes, in robot time). While a service of ``wait_for`` is missing, lockstep time stands still.
+
+Threads: incoming messages are applied in the Zenoh callbacks, under one lock; in lockstep the callback of
+the answering wheel command advances the robot and publishes the next state itself, so a lockstep tick
+costs no thread wake-up in this process. The main thread (``run``) paces real time, and in lockstep only
+enforces the timeout and the hold while a controller is missing.
 """
 
 from __future__ import annotations
@@ -26,11 +32,12 @@ import time
 from dataclasses import dataclass, field
 
 from services.robot.core import SimRobot, WheelObservation
-from shared.bus import AliveSet, Bus, Inbox, Received
+from shared.bus import AliveSet, Bus, Received
 from shared.faults import ActiveFault, FaultSchedule
 from shared.keys import Topic
 from shared.messages import (
     WHEEL_FAULTS,
+    Clock,
     Fault,
     FaultEvent,
     GoalEvent,
@@ -65,29 +72,44 @@ class RobotNode:
         self.robot = robot
         self.lockstep = settings.clock.mode == "lockstep"
         self.wait_for = wait_for if wait_for is not None else {"actuator"}
-        self.inbox = Inbox()
         self.alive = AliveSet()
         self.faults = FaultSchedule(WHEEL_FAULTS)
         self.stats = RobotNodeStats()
+        self._lock = threading.Condition(threading.Lock())
+        # Lockstep state, guarded by the lock: whether the callbacks may advance time now, the tick budget,
+        # and when the state being answered was published.
+        self._advancing = False
+        self._answered = False  # the current tick's answer came while time could not advance
+        self._max_ticks: int | None = None
+        self._published_at = 0.0
         self._pub_state = bus.publisher(Topic.WHEEL_STATE)
         self._pub_truth = bus.publisher(Topic.TRUTH)
+        self._pub_clock = bus.publisher(Topic.CLOCK)
         self._pub_fault_event = bus.publisher(Topic.FAULT_EVENT)
-        bus.subscribe_into(self.inbox, Topic.WHEEL_CMD, Topic.FAULT, Topic.GOAL_EVENT)
+        for topic in (Topic.WHEEL_CMD, Topic.FAULT, Topic.GOAL_EVENT):
+            bus.subscribe(topic, self._on_message)
         bus.watch_alive(self._on_alive)
         bus.serve_ping()
         bus.declare_alive()
 
     def _on_alive(self, robot_id: str, service: str, alive: bool) -> None:
         self.alive.update(robot_id, service, alive)
-        # Wake the loop so a lockstep wait notices a controller that went away.
-        self.inbox.push(None)
+        with self._lock:
+            # Wake the loop so a lockstep wait notices a controller that went away (or came back).
+            self._lock.notify()
 
-    # -- message handling --------------------------------------------------------------------------
+    # -- message handling (Zenoh callback threads, under the lock) --------------------------------------
 
-    def _handle(self, item: Received | None) -> bool:
-        """Apply one inbox item; True when it is the wheel command answering the current tick."""
-        if item is None:
-            return False
+    def _on_message(self, item: Received) -> None:
+        with self._lock:
+            if self._handle(item):
+                if self._advancing:
+                    self._advance(answered=True)
+                else:
+                    self._answered = True
+
+    def _handle(self, item: Received) -> bool:
+        """Apply one message; True when it is the wheel command answering the current tick."""
         msg = item.msg
         if isinstance(msg, WheelCmd):
             self.robot.command(msg.u)
@@ -159,60 +181,95 @@ class RobotNode:
                 lockstep=self.lockstep,
             )
         )
+        if self.robot.is_frame_tick:
+            frame = obs.tick // self.robot.params.ticks_per_frame
+            self._pub_clock.put(Clock(stamp_s=obs.stamp_s, seq=frame, lockstep=self.lockstep))
 
     # -- main loop ---------------------------------------------------------------------------------
 
     def _controllers_ready(self) -> bool:
         return self.wait_for <= self.alive.services(self.bus.robot_id)
 
-    def run(self, stop: threading.Event, max_ticks: int | None = None) -> RobotNodeStats:
-        """Run until ``stop`` is set (or ``max_ticks`` ticks have passed)."""
-        period_s = self.robot.params.control_dt_s / self.settings.clock.speed
-        timeout_s = self.settings.clock.lockstep_timeout_s
-        started = time.monotonic()
-        next_wall = started
+    def _done(self, stop: threading.Event) -> bool:
+        return stop.is_set() or (self._max_ticks is not None and self.stats.ticks >= self._max_ticks)
+
+    def _advance(self, answered: bool) -> None:
+        """One tick: physics, faults, and the next state on the bus (the caller holds the lock)."""
         if self.lockstep:
-            self._wait_ready(stop)
-        obs = self.robot.observe()
+            self.stats.waits_s.append(time.monotonic() - self._published_at)
+            if not answered:
+                self.stats.lockstep_timeouts += 1
+        self._answered = False
+        obs = self.robot.tick()
+        self.stats.ticks += 1
         self._apply_faults()
         self._publish(obs)
-        while not stop.is_set() and (max_ticks is None or self.stats.ticks < max_ticks):
+        self._published_at = time.monotonic()
+        if self._max_ticks is not None and self.stats.ticks >= self._max_ticks:
+            self._advancing = False
+            self._lock.notify()
+
+    def run(self, stop: threading.Event, max_ticks: int | None = None) -> RobotNodeStats:
+        """Run until ``stop`` is set (or ``max_ticks`` ticks have passed)."""
+        started = time.monotonic()
+        with self._lock:
+            self._max_ticks = max_ticks
             if self.lockstep:
-                waited = time.monotonic()
-                answered = False
-                deadline = waited + timeout_s
-                while not answered and not stop.is_set():
-                    left = deadline - time.monotonic()
-                    if left <= 0:
-                        self.stats.lockstep_timeouts += 1
-                        break
-                    answered = self._handle(self.inbox.get(left))
-                    if not answered and not self._controllers_ready():
-                        self._wait_ready(stop)
-                        deadline = time.monotonic() + timeout_s
-                self.stats.waits_s.append(time.monotonic() - waited)
-                self._drain()
+                self._run_lockstep(stop)
             else:
-                next_wall += period_s
-                while True:
-                    left = next_wall - time.monotonic()
-                    if left <= 0:
-                        break
-                    self._handle(self.inbox.get(left))
-                self._drain()
-                if time.monotonic() - next_wall > 50 * period_s:
-                    log.warning(
-                        "real-time loop fell %.2f s behind; resynchronising", time.monotonic() - next_wall
-                    )
-                    next_wall = time.monotonic()
-            obs = self.robot.tick()
-            self.stats.ticks += 1
-            self._apply_faults()
-            self._publish(obs)
+                self._run_realtime(stop)
+            self._advancing = False
         self.stats.wall_s = time.monotonic() - started
         if self.lockstep and len(self.stats.waits_s) > 10:
             self._log_waits()
         return self.stats
+
+    def _run_lockstep(self, stop: threading.Event) -> None:
+        """The callbacks advance time; this thread times out silent controllers and holds for absent ones."""
+        timeout_s = self.settings.clock.lockstep_timeout_s
+        self._wait_ready(stop)
+        obs = self.robot.observe()
+        self._apply_faults()
+        self._publish(obs)
+        self._published_at = time.monotonic()
+        self._advancing = True
+        if self._answered:
+            self._advance(answered=True)
+        while not self._done(stop):
+            if not self._controllers_ready():
+                self._advancing = False
+                self._wait_ready(stop)
+                # Time stood still; the wait for the current tick's answer starts over.
+                self._published_at = time.monotonic()
+                self._advancing = True
+                if self._answered:
+                    self._advance(answered=True)
+                continue
+            left = self._published_at + timeout_s - time.monotonic()
+            if left <= 0:
+                self._advance(answered=False)
+                continue
+            self._lock.wait(min(left, 0.1))
+
+    def _run_realtime(self, stop: threading.Event) -> None:
+        """One tick every ``control_dt / speed`` wall seconds with the latest command."""
+        period_s = self.robot.params.control_dt_s / self.settings.clock.speed
+        next_wall = time.monotonic()
+        obs = self.robot.observe()
+        self._apply_faults()
+        self._publish(obs)
+        while not self._done(stop):
+            next_wall += period_s
+            while (left := next_wall - time.monotonic()) > 0 and not stop.is_set():
+                self._lock.wait(left)
+            if stop.is_set():
+                break
+            if time.monotonic() - next_wall > 50 * period_s:
+                log.warning(
+                    "real-time loop fell %.2f s behind; resynchronising", time.monotonic() - next_wall
+                )
+                next_wall = time.monotonic()
+            self._advance(answered=True)
 
     def _log_waits(self) -> None:
         """Where lockstep wall time goes: the answer wait of camera-frame ticks against the others."""
@@ -229,15 +286,12 @@ class RobotNode:
             1e3 * off[len(off) // 2] if off else float("nan"),
         )
 
-    def _drain(self) -> None:
-        while (item := self.inbox.get(0.0)) is not None:
-            self._handle(item)
-
     def _wait_ready(self, stop: threading.Event) -> None:
-        """Lockstep: hold robot time until every service of ``wait_for`` is alive."""
+        """Lockstep: hold robot time until every service of ``wait_for`` is alive (the caller holds the
+        lock; messages keep being applied by the callbacks meanwhile)."""
         if self._controllers_ready():
             return
         log.info("lockstep: robot time holds until %s are alive", ", ".join(sorted(self.wait_for)))
         while not stop.is_set() and not self._controllers_ready():
-            self._handle(self.inbox.get(0.1))
+            self._lock.wait(0.1)
         log.info("lockstep: running")

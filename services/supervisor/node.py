@@ -6,7 +6,7 @@ Contract
 |---|---|---|---|
 | goalreach/<id>/pose | in | Pose | 20 Hz |
 | goalreach/<id>/reference | in | Reference | 20 Hz, one per pose (same stamp) |
-| goalreach/<id>/wheel_state | in | WheelState | the robot's clock: staleness and lost processes |
+| goalreach/<id>/clock | in | Clock | the robot's time, 20 Hz: staleness and lost processes |
 | goalreach/<id>/mission_goal | in | MissionGoal | a goal sequence |
 | goalreach/<id>/mission_control | in | MissionControl | cancel / acknowledge |
 | goalreach/<id>/command | out | Command | one per evaluation (stamp = the frame) |
@@ -17,8 +17,12 @@ Contract
 | goalreach/<id>/alive/supervisor | token | | while running |
 
 Evaluation is triggered when the pose and the reference of the same frame have both arrived, so a lockstep
-run evaluates the same data every time. If the frame's data never comes, the robot's clock (wheel states)
+run evaluates the same data every time. If the frame's data never comes, the robot's clock (``clock``)
 triggers an evaluation without it once the streams are stale (> T_lost) or a required process has gone.
+
+Threads: messages are handled in the Zenoh callbacks under one lock, so the command of a frame is published
+from the callback of the message that completes it (no thread hand-off on the lockstep critical path); the
+worker thread (``run``) only re-publishes the state while nothing happens.
 """
 
 from __future__ import annotations
@@ -37,10 +41,11 @@ from services.supervisor.core import (
     RefSample,
     Supervisor,
 )
-from shared.bus import AliveSet, Bus, Inbox, Received
+from shared.bus import AliveSet, Bus, Received
 from shared.keys import Topic
 from shared.messages import (
     ActiveGoal,
+    Clock,
     Command,
     GoalEvent,
     GoalStatus,
@@ -51,7 +56,6 @@ from shared.messages import (
     Reference,
     SupervisorState,
     Transition,
-    WheelState,
 )
 from shared.settings import Settings
 
@@ -68,7 +72,8 @@ class SupervisorNode:
         self.bus = bus
         self.core = core
         self.frame_s = core.params.T_s
-        self.inbox = Inbox()
+        self._lock = threading.Lock()
+        self._closed = False
         self.alive = AliveSet()
         self.poses: dict[int, PoseSample] = {}
         self.refs: dict[int, RefSample] = {}
@@ -80,14 +85,8 @@ class SupervisorNode:
         self._pub_transition = bus.publisher(Topic.TRANSITION)
         self._pub_goal = bus.publisher(Topic.ACTIVE_GOAL)
         self._pub_event = bus.publisher(Topic.GOAL_EVENT)
-        bus.subscribe_into(
-            self.inbox,
-            Topic.POSE,
-            Topic.REFERENCE,
-            Topic.WHEEL_STATE,
-            Topic.MISSION_GOAL,
-            Topic.MISSION_CONTROL,
-        )
+        for topic in (Topic.POSE, Topic.REFERENCE, Topic.CLOCK, Topic.MISSION_GOAL, Topic.MISSION_CONTROL):
+            bus.subscribe(topic, self._on_message)
         bus.watch_alive(self._on_alive)
         bus.declare_alive()
 
@@ -98,6 +97,11 @@ class SupervisorNode:
         return frozenset(REQUIRED_SERVICES) - self.alive.services(self.bus.robot_id)
 
     # -- inputs ------------------------------------------------------------------------------------
+
+    def _on_message(self, item: Received) -> None:
+        with self._lock:
+            if not self._closed:
+                self.handle(item)
 
     def handle(self, item: Received) -> None:
         msg = item.msg
@@ -110,7 +114,7 @@ class SupervisorNode:
                 msg.v_mps, msg.omega_radps, msg.valid, msg.goal_reached, msg.mission_id, msg.goal_index
             )
             self._try_pair(msg.stamp_s)
-        elif isinstance(msg, WheelState):
+        elif isinstance(msg, Clock):
             self.robot_s = max(self.robot_s, msg.stamp_s)
             self._clock(msg.stamp_s)
         elif isinstance(msg, MissionGoal):
@@ -248,14 +252,15 @@ class SupervisorNode:
         )
 
     def run(self, stop: threading.Event) -> None:
-        self._publish(self.core.flush(), 0.0, command=False)
-        while not stop.is_set():
-            item = self.inbox.get(0.1)
-            if item is not None:
-                self.handle(item)
-            if time.monotonic() - self._last_publish > REPUBLISH_S:
-                # Late joiners (a restarted planner, the mission service) learn the state and goal.
-                stamp = max(self.last_eval_s, 0.0)
-                self._pub_goal.put(self._active_goal(stamp, self.core.target))
-                self._pub_state.put(self._state(stamp))
-                self._last_publish = time.monotonic()
+        with self._lock:
+            self._publish(self.core.flush(), 0.0, command=False)
+        while not stop.wait(0.1):
+            with self._lock:
+                if time.monotonic() - self._last_publish > REPUBLISH_S:
+                    # Late joiners (a restarted planner, the mission service) learn the state and goal.
+                    stamp = max(self.last_eval_s, 0.0)
+                    self._pub_goal.put(self._active_goal(stamp, self.core.target))
+                    self._pub_state.put(self._state(stamp))
+                    self._last_publish = time.monotonic()
+        with self._lock:
+            self._closed = True

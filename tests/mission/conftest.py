@@ -1,9 +1,10 @@
 """Fixtures of the mission-service tests: the real mission service as a process, and a small fake robot.
 
-``FakeRobot`` plays the simulated robot, the planner and the actuator on the bus (ground truth, references,
-reached goal events, liveliness) with a plain unicycle that follows the supervisor's command, so the real
-router, localization, supervisor and mission service can run a mission end to end before the real planner
-and actuator exist, in a few wall seconds (robot time runs ``speed`` times faster than the wall clock).
+``FakeRobot`` plays the simulated robot, the planner and the actuator on the bus (ground truth, the robot's
+clock, references, reached goal events, liveliness) with a plain unicycle that follows the supervisor's
+command, so the real router, localization, supervisor and mission service can run a mission end to end
+before the real planner and actuator exist, in a few wall seconds (robot time runs ``speed`` times faster
+than the wall clock).
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from services.launcher import ProcessGroup, endpoint_host_port, module_exists, s
 from services.robot.bench import free_port
 from shared.bus import AliveSet, Bus, Inbox, open_session
 from shared.keys import Topic
-from shared.messages import Command, GoalEvent, Point, Pose, Reference, SupervisorState, Truth
+from shared.messages import Clock, Command, GoalEvent, Point, Pose, Reference, SupervisorState, Truth
 from shared.settings import BusSettings
 from tests.conftest import settings_for
 
@@ -174,6 +175,7 @@ class FakeRobot:
 
     def start(self) -> None:
         self._truth = self.robot_bus.publisher(Topic.TRUTH)
+        self._clock = self.robot_bus.publisher(Topic.CLOCK)
         self._ref = self.planner_bus.publisher(Topic.REFERENCE)
         self._event = self.planner_bus.publisher(Topic.GOAL_EVENT)
         self._inbox = Inbox()
@@ -210,6 +212,7 @@ class FakeRobot:
             self._truth.put(
                 Truth(stamp_s=self.t_s, x_m=self.x, y_m=self.y, theta_rad=self.theta, v_mps=v, omega_radps=w)
             )
+            self._clock.put(Clock(stamp_s=self.t_s))
             next_at += period
             time.sleep(max(0.0, next_at - time.monotonic()))
 

@@ -8,7 +8,7 @@ import pytest
 
 from shared.bus import AliveSet, Inbox
 from shared.keys import Topic, key
-from shared.messages import Fault, FaultEvent, Truth, WheelCmd, WheelState
+from shared.messages import Clock, Fault, FaultEvent, Truth, WheelCmd, WheelState
 from tests.conftest import settings_for
 
 pytestmark = pytest.mark.integration
@@ -84,9 +84,20 @@ def test_lockstep_holds_time_until_the_controller_is_alive(router, services, mak
     while (item := states.get(0.0)) is not None:
         seen.append(item.msg.stamp_s)
     assert all(s == 0.0 for s in seen), f"robot time ran without a controller: {seen[:5]}"
+    clocks = Inbox()
+    bus.subscribe_into(clocks, Topic.CLOCK)
     bus.declare_alive()
     got = drive(bus, states, [0.05] * 4, until_s=2.0)
     assert got[-1].lockstep and got[-1].stamp_s >= 2.0
+    # The robot's clock: one message per camera frame (every 5th tick), stamped with the frame's time.
+    time.sleep(0.2)
+    ticks = []
+    while (item := clocks.get(0.0)) is not None:
+        assert isinstance(item.msg, Clock) and item.msg.lockstep
+        ticks.append(item.msg)
+    stamps = [c.stamp_s for c in ticks if c.stamp_s <= 2.0]
+    assert stamps == pytest.approx([0.05 * k for k in range(len(stamps))]) and len(stamps) == 41
+    assert [c.seq for c in ticks[: len(stamps)]] == list(range(len(stamps)))
 
 
 def run_lockstep_once(router_endpoint: str, services, make_bus, seed: int, robot_id: str) -> list[bytes]:

@@ -10,6 +10,7 @@ from shared.bus import AliveSet, Inbox
 from shared.keys import Topic
 from shared.messages import (
     ActiveGoal,
+    Clock,
     Command,
     Fault,
     FaultTrigger,
@@ -93,3 +94,46 @@ def test_supervisor_gates_references_and_brakes_on_an_injected_pose_jump(router,
     assert by_stamp[1.05].v_mps == pytest.approx(0.2 - 0.1 * 0.05 * 2), "the paper's braking profile"
     t = collect(trans, Transition, 2.0, until=lambda m: m.to_mode == Mode.BRAKE)
     assert t[-1].reason == "pose_jump" and t[-1].stamp_s == pytest.approx(1.0)
+
+
+def test_the_robots_clock_brakes_when_the_planner_disappears(router, services, make_bus) -> None:
+    """With the planner gone no reference comes, so only the robot's clock can trigger the evaluation."""
+    settings = settings_for(router)
+    services("localization", settings)
+    services("supervisor", settings)
+    robot = make_bus(router, "robot")
+    robot.declare_alive()
+    make_bus(router, "actuator").declare_alive()
+    planner = make_bus(router, "planner")
+    token = planner.declare_alive()
+    alive = AliveSet()
+    robot.watch_alive(alive.update)
+    assert alive.wait_for("r1", {"localization", "supervisor"}, 20)
+    poses, cmds, trans, goals = Inbox(), Inbox(), Inbox(), Inbox()
+    robot.subscribe_into(poses, Topic.POSE)
+    robot.subscribe_into(cmds, Topic.COMMAND)
+    robot.subscribe_into(trans, Topic.TRANSITION)
+    robot.subscribe_into(goals, Topic.ACTIVE_GOAL)
+    truth_pub, clock_pub = robot.publisher(Topic.TRUTH), robot.publisher(Topic.CLOCK)
+    ref_pub = planner.publisher(Topic.REFERENCE)
+    robot.publisher(Topic.MISSION_GOAL).put(
+        MissionGoal(stamp_s=0.0, mission_id="t2", goals=[GoalSpec(x=10.0, y=0.0)])
+    )
+    assert collect(goals, ActiveGoal, 5.0, until=lambda g: g.active)
+    for k in range(60):  # 3 s of frames; the planner goes away after 1 s
+        t = round(k * 0.05, 6)
+        if k == 20:
+            token.undeclare()
+            time.sleep(0.5)  # the token's removal reaches the supervisor
+        truth = Truth(stamp_s=t, seq=k, x_m=0.01 * k, y_m=0.0, theta_rad=0.0, v_mps=0.2, omega_radps=0.0)
+        truth_pub.put(truth)
+        clock_pub.put(Clock(stamp_s=t, seq=k))
+        collect(poses, Pose, 5.0, until=lambda p, t=t: p.stamp_s == t)
+        if k < 20:
+            ref_pub.put(Reference(stamp_s=t, v_mps=0.2, omega_radps=0.0, mission_id="t2", goal_index=0))
+            assert collect(cmds, Command, 5.0, until=lambda c, t=t: c.stamp_s == t)
+    got = collect(trans, Transition, 3.0, until=lambda m: m.to_mode == Mode.BRAKE)
+    assert got and got[-1].to_mode == Mode.BRAKE and got[-1].reason == "process_lost", got
+    assert got[-1].stamp_s == pytest.approx(1.0), "the first clock tick after the planner left"
+    braking = [c for c in collect(cmds, Command, 1.0) if c.stamp_s >= 1.0]
+    assert braking and all(c.mode == Mode.BRAKE for c in braking)

@@ -1,0 +1,103 @@
+"""The scalar decision of the planner service is the array path's, field for field, bit for bit."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from services.planner.env import PolicySide, ZeroLock, goal_features
+from services.planner.policy import ARTIFACT_DIR, GreedyPolicy, load_policy
+from services.planner.scalar import ScalarPolicy
+from shared.params import load_params
+
+FIELDS = (
+    "a_v",
+    "a_w",
+    "omega_zero",
+    "state",
+    "action_raw",
+    "action_exec",
+    "hysteresis_active",
+    "zero_lock_active",
+    "stop_governor_active",
+    "turn_governor_active",
+)
+
+
+def shipped_profiles() -> list[str]:
+    return sorted(json.loads(p.read_text())["profile"] for p in ARTIFACT_DIR.glob("qtable_*.json"))
+
+
+def states(policy: GreedyPolicy, n: int, seed: int) -> list[tuple[float, float, float, float]]:
+    """Random states where the mechanisms act: near and far, on and off the speed lattice, at rest."""
+    p = policy.params
+    rng = np.random.default_rng(seed)
+    out = []
+    for k in range(n):
+        kind = k % 4
+        d = float(rng.uniform(0.0, 0.6) if kind < 2 else rng.uniform(0.0, 14.0))
+        e = float(rng.uniform(-0.1, 0.1) if kind == 0 else rng.uniform(-math.pi, math.pi))
+        if kind == 3:
+            v, w = 0.0, 0.0  # at rest: the stopping governor's idle rule
+        elif kind == 1:
+            # On the lattice the planner's own integrator produces.
+            v = float(np.clip(rng.integers(0, 40) * p.da_v_mps2 * p.dt_s, p.v_min_mps, p.v_max_mps))
+            w = float(rng.integers(-10, 11) * p.da_omega_radps2 * p.dt_s)
+            w = min(max(w, p.omega_min_radps), p.omega_max_radps)
+        else:
+            v = float(rng.uniform(p.v_min_mps, p.v_max_mps))
+            w = float(rng.uniform(p.omega_min_radps, p.omega_max_radps))
+            if k % 8 == 0:
+                w = float(rng.uniform(-1.0, 1.0) * p.omega_db_radps)  # hysteresis's band
+        out.append((d, e, v, w))
+    # Features as the service computes them, from a pose and a goal.
+    for _ in range(n // 4):
+        x, y, th, gx, gy = (float(a) for a in rng.uniform(-5, 5, 5))
+        d_arr, e_arr = goal_features(x, y, th, gx, gy)
+        out.append((float(d_arr), float(e_arr), float(rng.uniform(0, p.v_max_mps)), 0.0))
+    return out
+
+
+def assert_same(policy: GreedyPolicy, n: int, seed: int) -> None:
+    scalar = ScalarPolicy(policy)
+    for d, e, v, w in states(policy, n, seed):
+        ref = policy.decide(np.array([d]), np.array([e]), np.array([v]), np.array([w]))
+        got = scalar.decide(d, e, v, w)
+        for name in FIELDS:
+            want = getattr(ref, name)[0]
+            have = getattr(got, name)
+            assert have == want, f"{name} differs at d={d!r} e={e!r} v={v!r} w={w!r}: {have!r} != {want!r}"
+
+
+@pytest.mark.parametrize("profile", shipped_profiles())
+def test_scalar_decision_is_the_array_decision_for_every_shipped_table(profile: str) -> None:
+    assert_same(load_policy(load_params(profile)), 6000, seed=11)
+
+
+@pytest.mark.parametrize(
+    "side",
+    [
+        PolicySide(hysteresis=False, zero_lock=ZeroLock.OFF),
+        PolicySide(hysteresis=True, zero_lock=ZeroLock.BRAKE),
+        PolicySide(hysteresis=False, zero_lock=ZeroLock.CLAMP, stop_governor=True, turn_governor=False),
+        PolicySide(hysteresis=True, zero_lock=ZeroLock.OFF, stop_governor=False, turn_governor=True),
+    ],
+)
+def test_scalar_decision_matches_in_every_policy_side_configuration(side: PolicySide) -> None:
+    base = load_policy(load_params("planner_governed"))
+    assert_same(base.with_side(side), 3000, seed=12)
+
+
+def test_the_comparison_can_fail() -> None:
+    """A scalar port with one wrong constant is caught (the test above is not vacuous)."""
+    policy = load_policy(load_params("planner_governed"))
+    scalar = ScalarPolicy(policy)
+    scalar.a_w_levels = [x * 1.5 for x in scalar.a_w_levels]
+    mismatches = 0
+    for d, e, v, w in states(policy, 400, seed=13):
+        ref = policy.decide(np.array([d]), np.array([e]), np.array([v]), np.array([w]))
+        mismatches += scalar.decide(d, e, v, w).a_w != ref.a_w[0]
+    assert mismatches > 0
