@@ -105,11 +105,25 @@ class Recorder:
     write to one more link; on the lockstep critical path that was measured at several percent of the
     experiments' wall time (services/experiments/runner.py records poses, references and commands this
     way). Buffered; :meth:`close` (called by :meth:`Bus.close`) flushes it.
+
+    With ``timing``, it also notes the ``time.perf_counter()`` (CLOCK_MONOTONIC: one clock for every
+    process of a host) at which each message of any topic is put and at which each received one enters its
+    callback, and writes them to ``<service>.timing.tsv`` on close: ``t_s kind topic stamp_s`` per line.
+    :mod:`services.experiments.timing` turns the files of a run into per-hop latencies.
     """
 
-    def __init__(self, directory: Path, service: str, topics: frozenset[Topic] | None = None) -> None:
+    def __init__(
+        self,
+        directory: Path,
+        service: str,
+        topics: frozenset[Topic] | None = None,
+        timing: bool = False,
+    ) -> None:
         directory.mkdir(parents=True, exist_ok=True)
         self.path = directory / f"{service}.jsonl"
+        self.timing_path = directory / f"{service}.timing.tsv"
+        self.timing = timing
+        self._marks: list[tuple[float, str, str, float]] = []
         self.topics = topics  # None: every topic
         self._file: BinaryIO | None = None  # opened by the first write: no empty files
         self._closed = False
@@ -120,7 +134,7 @@ class Recorder:
         if settings.directory is None:
             return None
         topics = frozenset(Topic(t) for t in settings.topics) or None
-        return cls(settings.directory, service, topics)
+        return cls(settings.directory, service, topics, settings.timing)
 
     def wants(self, topic: Topic) -> bool:
         return self.topics is None or topic in self.topics
@@ -133,12 +147,22 @@ class Recorder:
                 self._file = self.path.open("ab")
             self._file.write(b'{"topic":"' + topic.value.encode() + b'","msg":' + payload + b"}\n")
 
+    def mark(self, kind: str, topic: Topic, stamp_s: float, t_s: float) -> None:
+        """Note that a message of ``topic`` stamped ``stamp_s`` was put or received (``kind``) at ``t_s``."""
+        self._marks.append((t_s, kind, topic.value, stamp_s))  # one append: atomic, no lock on the hot path
+
     def close(self) -> None:
         with self._lock:
             self._closed = True
             if self._file is not None:
                 self._file.close()
                 self._file = None
+            if self._marks:
+                with self.timing_path.open("a") as f:
+                    f.writelines(
+                        f"{t:.7f}\t{kind}\t{topic}\t{stamp!r}\n" for t, kind, topic, stamp in self._marks
+                    )
+                self._marks = []
 
 
 def read_record(path: Path) -> Iterator[tuple[Topic, Message]]:
@@ -167,6 +191,7 @@ class TypedPublisher(Generic[M]):
         self._seq = 0
         self._lock = threading.Lock()
         self._recorder = recorder if recorder is not None and recorder.wants(topic) else None
+        self._timing = recorder if recorder is not None and recorder.timing else None
 
     def put(self, msg: M) -> None:
         with self._lock:
@@ -174,6 +199,8 @@ class TypedPublisher(Generic[M]):
                 msg = msg.model_copy(update={"seq": self._seq})
             self._seq += 1
             payload = encode(msg)
+            if self._timing is not None:
+                self._timing.mark("put", self.topic, msg.stamp_s, time.perf_counter())
             self._publisher.put(payload)
             if self._recorder is not None:
                 self._recorder.write(self.topic, payload)
@@ -270,13 +297,18 @@ class Bus:
         rid = robot_id or self.robot_id
         key_expr = f"goalreach/{rid}/{topic.value}" if rid == "*" else key(rid, topic)
 
+        timing = self.recorder if self.recorder is not None and self.recorder.timing else None
+
         def callback(sample: zenoh.Sample) -> None:
+            entered = time.perf_counter() if timing is not None else 0.0
             try:
                 sender, _ = parse_key(str(sample.key_expr))
                 msg = decode(model, sample.payload.to_bytes())
             except (MessageError, ValueError) as exc:
                 self._drops.warn(topic.value, f"{sample.key_expr}: {exc}")
                 return
+            if timing is not None:
+                timing.mark("rcv", topic, msg.stamp_s, entered)
             on_message(Received(topic, sender, msg))
 
         sub = self.session.declare_subscriber(key_expr, callback)

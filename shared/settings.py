@@ -21,6 +21,7 @@ at import time. The launcher hands its settings to child processes with :meth:`S
 | GOALREACH_LOG_LEVEL | log_level | INFO |
 | GOALREACH_RECORD_DIR | record.directory (services append what they publish to <dir>/<service>.jsonl) | off |
 | GOALREACH_RECORD_TOPICS | record.topics (comma-separated; empty: every topic) | (every topic) |
+| GOALREACH_RECORD_TIMING | record.timing (also log when each message is put and received) | false |
 """
 
 from __future__ import annotations
@@ -73,6 +74,7 @@ class RecordSettings(BaseModel):
 
     directory: Path | None = None
     topics: list[str] = Field(default_factory=list, description="topic names; empty: every topic")
+    timing: bool = Field(False, description="also log the monotonic time of every put and receipt")
 
     @field_validator("topics")
     @classmethod
@@ -140,6 +142,8 @@ class Settings(BaseModel):
             record["directory"] = v
         if (v := get("RECORD_TOPICS")) is not None:
             record["topics"] = split(v)
+        if (v := get("RECORD_TIMING")) is not None:
+            record["timing"] = _parse_bool(v, "GOALREACH_RECORD_TIMING")
         for name, field in (
             ("ROBOT_ID", "robot_id"),
             ("PROFILE", "profile"),
@@ -178,6 +182,7 @@ class Settings(BaseModel):
         if self.record.directory is not None:
             env["RECORD_DIR"] = str(self.record.directory)
             env["RECORD_TOPICS"] = ",".join(self.record.topics)
+            env["RECORD_TIMING"] = "true" if self.record.timing else "false"
         return {ENV_PREFIX + k: v for k, v in env.items()}
 
     def with_updates(self, **changes: object) -> Settings:

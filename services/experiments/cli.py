@@ -20,6 +20,11 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--profile", default="paper")
     p.add_argument("--max-robot-s", type=float, help="stop after this much robot time")
     p.add_argument("--out", type=Path, help="folder for logs, plots and result.json")
+    p.add_argument(
+        "--timing",
+        action="store_true",
+        help="add where the wall time goes: per-hop latencies (result 'timing')",
+    )
     p.add_argument("--json", action="store_true")
 
 
@@ -62,6 +67,7 @@ def _spec(
         profile=args.profile,
         max_robot_s=args.max_robot_s,
         out_dir=args.out,
+        timing=args.timing,
     )
 
 
@@ -89,6 +95,10 @@ def _table(result: dict[str, Any]) -> str:
         f = result["fault"]
         tail += f"\nfault {f['kind']} injected at {f['injected_at_s']} s, detected at {f['detected_at_s']} s"
         tail += f" ({f['detected_reason']})"
+    if result.get("timing"):
+        from services.experiments.timing import breakdown_table
+
+        tail += "\n\n" + breakdown_table(result["timing"])
     return table + tail
 
 

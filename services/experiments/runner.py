@@ -72,11 +72,13 @@ class Spec:
     wall_timeout_s: float = 900.0
     out_dir: Path | None = None
     zenoh_mode: str = "peer"
+    timing: bool = False  # record put/receive times and add the per-hop breakdown to the result
 
 
 @dataclass
 class Record:
-    """Everything the runner saw, in arrival order."""
+    """What the runner saw: events and the clock live, in arrival order; the 20 Hz streams (poses, truth,
+    references, commands) read back from the flight records after the run, in stamp order."""
 
     goal_events: list[GoalEvent] = field(default_factory=list)
     transitions: list[Transition] = field(default_factory=list)
@@ -140,8 +142,8 @@ def run_experiment(spec: Spec) -> dict[str, Any]:
     out_dir.mkdir(parents=True, exist_ok=True)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     record_dir = out_dir / "record"
-    for stale in record_dir.glob("*.jsonl"):  # the recorders append; a reused directory starts empty
-        stale.unlink()
+    for stale in [*record_dir.glob("*.jsonl"), *record_dir.glob("*.timing.tsv")]:
+        stale.unlink()  # the recorders append; a reused directory starts empty
     settings = Settings().with_updates(
         bus={"mode": spec.zenoh_mode, "connect": [endpoint]},
         clock={"mode": "lockstep", "lockstep_timeout_s": 2.0},
@@ -149,7 +151,7 @@ def run_experiment(spec: Spec) -> dict[str, Any]:
         seed=spec.seed,
         profile=spec.profile,
         log_level="INFO",
-        record={"directory": str(record_dir), "topics": [t.value for t in RECORDED]},
+        record={"directory": str(record_dir), "topics": [t.value for t in RECORDED], "timing": spec.timing},
     )
     wait_for = ",".join((*STACK[1:], "mission"))
     group = ProcessGroup()
@@ -223,6 +225,10 @@ def run_experiment(spec: Spec) -> dict[str, Any]:
     record.load_streams(record_dir)
     result = summarize(spec, record, wall_s, mission_id)
     result["out_dir"] = str(out_dir)
+    if spec.timing:
+        from services.experiments.timing import hop_breakdown
+
+        result["timing"] = hop_breakdown(record_dir)
     try:
         from services.experiments.plots import plot_experiment
 

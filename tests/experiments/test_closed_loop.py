@@ -33,8 +33,15 @@ def experiment(tmp_path, *args: str) -> dict:
 
 @needs_stack
 def test_fault_free_mission_reaches_every_goal_without_braking(tmp_path) -> None:
-    r = experiment(tmp_path, "--terrain", "asphalt", "--goals", "2,0;2,2", "--seed", "3")
+    r = experiment(tmp_path, "--terrain", "asphalt", "--goals", "2,0;2,2", "--seed", "3", "--timing")
     assert [g["status"] for g in r["goals"]] == ["reached", "reached"], r["modes"]
+    # Where the wall time went, from the services' timing records.
+    frame, tick = r["timing"]["frame_tick"], r["timing"]["ordinary_tick"]
+    assert frame["samples"] > 100 and tick["samples"] > 400
+    assert frame["steps"][-1]["event"] == "robot rcv wheel_cmd" and len(frame["steps"]) == 9
+    assert all(s["step_ms"] > 0 for s in frame["steps"] + tick["steps"]), "causal order across processes"
+    assert frame["total_ms"] > tick["total_ms"], "a frame tick waits for the whole chain"
+    assert r["timing"]["robot_turnaround_ms"] > 0 and r["timing"]["tick_wall_ms_mean"] > 0
     assert r["brakes"] == 0 and r["fault"] is None
     assert all(g["error_m"] <= 0.10 for g in r["goals"])
     assert r["rmse_m"] is not None and r["robot_s"] > 0 and r["wall_s"] > 0
