@@ -256,6 +256,33 @@ class Inbox:
             return len(self._items)
 
 
+class CallbackGate:
+    """A service's one lock, shared by its Zenoh callbacks and its own thread, and the switch that stops the
+    callbacks once the service has stopped.
+
+    Services handle messages in the callbacks themselves (README, "Bus contract"): :meth:`wrap` runs a handler
+    under the lock while the gate is open, so Zenoh's threads never run two handlers of one service at once.
+    ``lock`` is a condition, so the service's thread can wait on it for timeouts.
+    """
+
+    def __init__(self) -> None:
+        self.lock = threading.Condition(threading.Lock())
+        self.closed = False  # set under the lock
+
+    def wrap(self, handle: Callable[[Received], None]) -> Callable[[Received], None]:
+        def on_message(item: Received) -> None:
+            with self.lock:
+                if not self.closed:
+                    handle(item)
+
+        return on_message
+
+    def close(self) -> None:
+        """Stop the callbacks (from a thread that does not hold the lock)."""
+        with self.lock:
+            self.closed = True
+
+
 class Bus:
     """Typed publish/subscribe and liveliness for one robot over an open session."""
 

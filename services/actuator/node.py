@@ -38,7 +38,7 @@ import time
 from dataclasses import dataclass
 
 from services.actuator.core import ActuatorCore, ActuatorOutput
-from shared.bus import AliveSet, Bus, Received
+from shared.bus import AliveSet, Bus, CallbackGate, Received
 from shared.geometry import sides_to_body
 from shared.keys import Topic
 from shared.messages import ActuatorTelemetry, Command, Telemetry, WheelCmd, WheelState
@@ -73,15 +73,15 @@ class ActuatorNode:
         self.alive = AliveSet()
         self.stats = ActuatorNodeStats()
         self.command: Command | None = None
-        self._lock = threading.Condition(threading.Lock())
-        self._closed = False
+        self._gate = CallbackGate()
+        self._lock = self._gate.lock
         # A frame-tick wheel state waiting for its command, and the wall time it stops waiting.
         self._parked: WheelState | None = None
         self._parked_until = 0.0
         self._pub_cmd = bus.publisher(Topic.WHEEL_CMD)
         self._pub_telemetry = bus.publisher(Topic.TELEMETRY)
-        bus.subscribe(Topic.COMMAND, self._on_message)
-        bus.subscribe(Topic.WHEEL_STATE, self._on_message)
+        bus.subscribe(Topic.COMMAND, self._gate.wrap(self.handle))
+        bus.subscribe(Topic.WHEEL_STATE, self._gate.wrap(self.handle))
         bus.watch_alive(self._on_alive)
         bus.declare_alive()
 
@@ -96,11 +96,6 @@ class ActuatorNode:
         return self.alive.is_alive(self.bus.robot_id, "supervisor")
 
     # -- message handling (Zenoh callback threads, under the lock) --------------------------------------
-
-    def _on_message(self, item: Received) -> None:
-        with self._lock:
-            if not self._closed:
-                self.handle(item)
 
     def handle(self, item: Received) -> None:
         """Apply one message (a command, or a wheel state to answer); the caller holds the lock."""
@@ -204,5 +199,5 @@ class ActuatorNode:
                         wait_s = min(wait_s, left)
                     self._lock.wait(wait_s)
             finally:
-                self._closed = True
+                self._gate.closed = True  # under the lock
         return self.stats

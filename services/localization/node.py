@@ -22,7 +22,7 @@ import logging
 import threading
 
 from services.localization.core import PoseStandin
-from shared.bus import Bus, Received
+from shared.bus import Bus, CallbackGate, Received
 from shared.faults import FaultSchedule
 from shared.keys import Topic
 from shared.messages import POSE_FAULTS, Fault, FaultEvent, GoalEvent, GoalStatus, Pose, Truth
@@ -36,18 +36,12 @@ class LocalizationNode:
         self.bus = bus
         self.standin = standin
         self.faults = FaultSchedule(POSE_FAULTS)
-        self._lock = threading.Lock()
-        self._closed = False
+        self._gate = CallbackGate()
         self._pub_pose = bus.publisher(Topic.POSE)
         self._pub_event = bus.publisher(Topic.FAULT_EVENT)
         for topic in (Topic.TRUTH, Topic.FAULT, Topic.GOAL_EVENT):
-            bus.subscribe(topic, self._on_message)
+            bus.subscribe(topic, self._gate.wrap(self.handle))
         bus.declare_alive()
-
-    def _on_message(self, item: Received) -> None:
-        with self._lock:
-            if not self._closed:
-                self.handle(item)
 
     def handle(self, item: Received) -> None:
         msg = item.msg
@@ -96,5 +90,4 @@ class LocalizationNode:
         """The callbacks do the work; hold the service up until ``stop``."""
         while not stop.wait(0.5):  # a bounded wait, so the signal handler that sets ``stop`` always runs
             pass
-        with self._lock:
-            self._closed = True
+        self._gate.close()

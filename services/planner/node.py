@@ -45,7 +45,7 @@ from dataclasses import dataclass
 from pydantic import ValidationError
 
 from services.planner.policy import Goal, PlannerCore, PlannerOutput
-from shared.bus import AliveSet, Bus, Received
+from shared.bus import AliveSet, Bus, CallbackGate, Received
 from shared.keys import Topic
 from shared.messages import ActiveGoal, GoalEvent, GoalStatus, Mode, Point, Pose, Reference, SupervisorState
 from shared.settings import Settings
@@ -76,28 +76,26 @@ class PlannerNode:
         self.alive = AliveSet()
         self.stats = PlannerNodeStats()
         self.supervisor: SupervisorState | None = None
-        self._lock = threading.Condition(threading.Lock())
-        self._closed = False
+        self._gate = CallbackGate()
+        self._lock = self._gate.lock
         self._pending: deque[Pose] = deque()
         self._head_deadline: float | None = None  # when the oldest queued pose stops waiting
         self._pub_reference = bus.publisher(Topic.REFERENCE)
         self._pub_event = bus.publisher(Topic.GOAL_EVENT)
         for topic in (Topic.POSE, Topic.ACTIVE_GOAL, Topic.SUPERVISOR):
-            bus.subscribe(topic, self._on_message)
+            bus.subscribe(topic, self._gate.wrap(self._receive))
         bus.watch_alive(self._on_alive)
         bus.declare_alive()
 
     def _on_alive(self, robot_id: str, service: str, alive: bool) -> None:
         self.alive.update(robot_id, service, alive)
         with self._lock:
-            if not self._closed:
+            if not self._gate.closed:
                 self._serve()  # queued poses stop waiting for a supervisor that went away
 
-    def _on_message(self, item: Received) -> None:
-        with self._lock:
-            if not self._closed:
-                self._take(item)
-                self._serve()
+    def _receive(self, item: Received) -> None:
+        self._take(item)
+        self._serve()
 
     # -- inputs ------------------------------------------------------------------------------------
 
@@ -227,5 +225,5 @@ class PlannerNode:
                     left = 0.1 if deadline is None else max(0.0, min(0.1, deadline - time.monotonic()))
                     self._lock.wait(left)
             finally:
-                self._closed = True
+                self._gate.closed = True  # under the lock
         return self.stats

@@ -32,7 +32,7 @@ import time
 from dataclasses import dataclass, field
 
 from services.robot.core import SimRobot, WheelObservation
-from shared.bus import AliveSet, Bus, Received
+from shared.bus import AliveSet, Bus, CallbackGate, Received
 from shared.faults import ActiveFault, FaultSchedule
 from shared.keys import Topic
 from shared.messages import (
@@ -75,7 +75,8 @@ class RobotNode:
         self.alive = AliveSet()
         self.faults = FaultSchedule(WHEEL_FAULTS)
         self.stats = RobotNodeStats()
-        self._lock = threading.Condition(threading.Lock())
+        self._gate = CallbackGate()
+        self._lock = self._gate.lock
         # Lockstep state, guarded by the lock: whether the callbacks may advance time now, the tick budget,
         # and when the state being answered was published.
         self._advancing = False
@@ -87,7 +88,7 @@ class RobotNode:
         self._pub_clock = bus.publisher(Topic.CLOCK)
         self._pub_fault_event = bus.publisher(Topic.FAULT_EVENT)
         for topic in (Topic.WHEEL_CMD, Topic.FAULT, Topic.GOAL_EVENT):
-            bus.subscribe(topic, self._on_message)
+            bus.subscribe(topic, self._gate.wrap(self._receive))
         bus.watch_alive(self._on_alive)
         bus.serve_ping()
         bus.declare_alive()
@@ -100,13 +101,12 @@ class RobotNode:
 
     # -- message handling (Zenoh callback threads, under the lock) --------------------------------------
 
-    def _on_message(self, item: Received) -> None:
-        with self._lock:
-            if self._handle(item):
-                if self._advancing:
-                    self._advance(answered=True)
-                else:
-                    self._answered = True
+    def _receive(self, item: Received) -> None:
+        if self._handle(item):
+            if self._advancing:
+                self._advance(answered=True)
+            else:
+                self._answered = True
 
     def _handle(self, item: Received) -> bool:
         """Apply one message; True when it is the wheel command answering the current tick."""

@@ -41,7 +41,7 @@ from services.supervisor.core import (
     RefSample,
     Supervisor,
 )
-from shared.bus import AliveSet, Bus, Received
+from shared.bus import AliveSet, Bus, CallbackGate, Received
 from shared.keys import Topic
 from shared.messages import (
     ActiveGoal,
@@ -72,8 +72,8 @@ class SupervisorNode:
         self.bus = bus
         self.core = core
         self.frame_s = core.params.T_s
-        self._lock = threading.Lock()
-        self._closed = False
+        self._gate = CallbackGate()
+        self._lock = self._gate.lock
         self.alive = AliveSet()
         self.poses: dict[int, PoseSample] = {}
         self.refs: dict[int, RefSample] = {}
@@ -86,7 +86,7 @@ class SupervisorNode:
         self._pub_goal = bus.publisher(Topic.ACTIVE_GOAL)
         self._pub_event = bus.publisher(Topic.GOAL_EVENT)
         for topic in (Topic.POSE, Topic.REFERENCE, Topic.CLOCK, Topic.MISSION_GOAL, Topic.MISSION_CONTROL):
-            bus.subscribe(topic, self._on_message)
+            bus.subscribe(topic, self._gate.wrap(self.handle))
         bus.watch_alive(self._on_alive)
         bus.declare_alive()
 
@@ -97,11 +97,6 @@ class SupervisorNode:
         return frozenset(REQUIRED_SERVICES) - self.alive.services(self.bus.robot_id)
 
     # -- inputs ------------------------------------------------------------------------------------
-
-    def _on_message(self, item: Received) -> None:
-        with self._lock:
-            if not self._closed:
-                self.handle(item)
 
     def handle(self, item: Received) -> None:
         msg = item.msg
@@ -262,5 +257,4 @@ class SupervisorNode:
                     self._pub_goal.put(self._active_goal(stamp, self.core.target))
                     self._pub_state.put(self._state(stamp))
                     self._last_publish = time.monotonic()
-        with self._lock:
-            self._closed = True
+        self._gate.close()
