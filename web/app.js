@@ -3,6 +3,9 @@
 // Data: the WebSocket /api/v1/telemetry/ws pushes a frame (pose, reference, command, measured speeds,
 // supervisor state) 20 times a wall second whatever the robot clock does; the tables are re-read from the
 // REST API whenever a frame's events_version changes. Nothing is fetched from anywhere else.
+// The WebSocket needs the API token: the page trades it for a one-time ticket (POST /telemetry/ticket),
+// since a browser cannot send an Authorization header on a WebSocket and the token must stay out of URLs.
+// Without a (right) token the page stays a read-only view: it polls GET /telemetry (reads need no token).
 
 const API = "/api/v1";
 const PLOT_WINDOW_S = 60;
@@ -52,6 +55,8 @@ function initToken() {
   const store = () => localStorage.setItem("goalreach-token", $("token").value.trim());
   $("token").addEventListener("input", store);
   $("token").addEventListener("change", store);
+  // A token typed in while the page only polls: open the live stream now rather than at the next retry.
+  $("token").addEventListener("change", () => connectSoon(0));
 }
 
 function setStatus(text, kind = "") {
@@ -538,10 +543,69 @@ function render() {
   drawPlot("plot-omega", state.series.omega, 0.05);
 }
 
-function connect() {
+// --- the live stream ---------------------------------------------------------------------------
+
+const POLL_MS = 250;
+const stream = { ws: null, retry: null, poll: null };
+
+function setLink(linkState, title) {
+  $("link").dataset.state = linkState;
+  $("link").title = title;
+}
+
+// A one-time ticket for the WebSocket, or null when there is no token or it is not the service's.
+async function streamTicket() {
+  const token = $("token").value.trim();
+  if (!token) return null;
+  try {
+    const res = await fetch(API + "/telemetry/ticket", {
+      method: "POST",
+      headers: { Accept: "application/json", Authorization: `Bearer ${token}` },
+    });
+    return res.ok ? (await res.json()).ticket : null;
+  } catch (_) {
+    return null;
+  }
+}
+
+function startPolling() {
+  if (stream.poll) return;
+  stream.poll = setInterval(async () => {
+    try {
+      onFrame(await api("GET", "/telemetry"));
+    } catch (_) {
+      // The service is away: the next poll, or the stream once it is back, catches up.
+    }
+  }, POLL_MS);
+}
+
+function stopPolling() {
+  clearInterval(stream.poll);
+  stream.poll = null;
+}
+
+function connectSoon(ms) {
+  clearTimeout(stream.retry);
+  stream.retry = setTimeout(connect, ms);
+}
+
+async function connect() {
+  if (stream.ws) return;
+  const ticket = await streamTicket();
+  if (stream.ws) return;
+  if (!ticket) {
+    setLink("polling", "no live stream without the API token: polling the latest frame");
+    startPolling();
+    connectSoon(3000);
+    return;
+  }
   const proto = location.protocol === "https:" ? "wss:" : "ws:";
-  const ws = new WebSocket(`${proto}//${location.host}${API}/telemetry/ws`);
-  ws.onopen = () => ($("link").dataset.state = "up");
+  const ws = new WebSocket(`${proto}//${location.host}${API}/telemetry/ws?ticket=${encodeURIComponent(ticket)}`);
+  stream.ws = ws;
+  ws.onopen = () => {
+    stopPolling();
+    setLink("up", "telemetry stream");
+  };
   ws.onmessage = (ev) => {
     try {
       onFrame(JSON.parse(ev.data));
@@ -550,8 +614,10 @@ function connect() {
     }
   };
   ws.onclose = () => {
-    $("link").dataset.state = "down";
-    setTimeout(connect, 1000);
+    stream.ws = null;
+    setLink("down", "telemetry stream: reconnecting");
+    startPolling();
+    connectSoon(1000);
   };
 }
 

@@ -5,7 +5,9 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import socket
 import sys
+from pathlib import Path
 
 import uvicorn
 import zenoh
@@ -19,6 +21,48 @@ from shared.runtime import setup_logging, stop_event_on_signals
 from shared.settings import SettingsError
 
 log = logging.getLogger("mission")
+# The service never reads from the telemetry WebSocket: a client's messages only need to fit a close frame.
+WS_MAX_MESSAGE_BYTES = 4096
+
+
+def listen_socket(host: str, port: int, send_buffer_bytes: int) -> socket.socket:
+    """The HTTP listening socket, with a fixed send buffer that every accepted connection inherits.
+
+    Linux grows a socket's send buffer up to 4 MiB when the peer reads slowly; a WebSocket client that
+    stops reading would then hold megabytes of frames in the kernel before the service could notice. With
+    the buffer fixed, a stalled client fills it within seconds and is dropped (GOALREACH_WS_SEND_TIMEOUT_S).
+    """
+    family, kind, proto, _, address = socket.getaddrinfo(
+        host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE
+    )[0]
+    sock = socket.socket(family, kind, proto)
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, send_buffer_bytes)
+        sock.bind(address)
+        sock.set_inheritable(True)
+    except OSError:
+        sock.close()
+        raise
+    return sock
+
+
+def write_token_file(path: Path, token: str) -> None:
+    """Write ``token`` to ``path``, readable and writable by this user only (0600), replacing what was there.
+
+    Written to a temporary file first and renamed, so no reader ever sees a half-written token, and the mode
+    is set at creation, so the token is never readable by others, not even for a moment.
+    """
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.unlink(missing_ok=True)
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    try:
+        os.write(fd, (token + "\n").encode())
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+    os.replace(tmp, path)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -41,14 +85,27 @@ def main(argv: list[str] | None = None) -> int:
     common = settings.common
     setup_logging(common.log_level, "mission")
     if settings.token_generated:
+        # The token itself is never logged: logs are collected and shared, the file stays with this user.
+        token_file = settings.token_file()
+        try:
+            write_token_file(token_file, settings.api_token.get_secret_value())
+        except OSError as exc:
+            log.error("GOALREACH_API_TOKEN is not set and the generated token cannot be written: %s", exc)
+            return 2
         log.warning(
-            "GOALREACH_API_TOKEN is not set: mutating endpoints accept this generated token: %s",
-            settings.api_token.get_secret_value(),
+            "GOALREACH_API_TOKEN is not set: mutating endpoints accept a generated token, in %s (mode 0600)",
+            token_file,
         )
     try:
-        db = Database(settings.db_path)
+        db = Database(settings.db_path, settings.db_max_events)
     except DatabaseError as exc:
         log.error("%s", exc)
+        return 2
+    try:
+        listener = listen_socket(settings.http_host, settings.http_port, settings.http_send_buffer_bytes)
+    except OSError as exc:
+        log.error("cannot listen on %s:%d: %s", settings.http_host, settings.http_port, exc)
+        db.close()
         return 2
     try:
         with open_session(common.bus) as session:
@@ -64,6 +121,7 @@ def main(argv: list[str] | None = None) -> int:
                     log_config=None,
                     access_log=common.log_level == "DEBUG",
                     lifespan="off",
+                    ws_max_size=WS_MAX_MESSAGE_BYTES,
                     # Open WebSockets must not hold a stop up: the launcher kills what lingers after 8 s.
                     timeout_graceful_shutdown=3,
                 )
@@ -72,14 +130,14 @@ def main(argv: list[str] | None = None) -> int:
                     common.robot_id,
                     common.clock.mode,
                     settings.http_host,
-                    settings.http_port,
+                    listener.getsockname()[1],
                     settings.db_path,
                 )
                 # uvicorn handles SIGINT/SIGTERM itself and, once it has stopped serving, re-raises the signal
                 # to the handler it found: ours only records it, so the bus and the file are released below.
                 stop_event_on_signals()
                 server = uvicorn.Server(config)
-                server.run()
+                server.run(sockets=[listener])
                 if not server.started:
                     log.error(
                         "the HTTP server did not start on %s:%d", settings.http_host, settings.http_port
@@ -92,6 +150,7 @@ def main(argv: list[str] | None = None) -> int:
         log.error("cannot join the Zenoh network at %s: %s", ", ".join(common.bus.connect), exc)
         return 2
     finally:
+        listener.close()
         db.close()
     log.info("mission service stopped")
     return 0

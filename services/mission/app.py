@@ -2,7 +2,9 @@
 
 The API lives under ``/api/v1`` (OpenAPI at ``/openapi.json``, docs at ``/docs``); the dashboard's
 static files from ``web/`` are served at ``/``. The app holds no state of its own: the settings and the
-bridge (bus side, database) are built by ``main`` or by a test and handed in.
+bridge (bus side, database) are built by ``main`` or by a test and handed in. In front of every route,
+:class:`~services.mission.guard.RequestGuard` limits the body size and checks the token of mutating requests
+before a body is read; the telemetry WebSockets share one :class:`~services.mission.stream.TelemetryHub`.
 """
 
 from __future__ import annotations
@@ -18,9 +20,11 @@ from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
 
 from services.mission.bridge import Bridge
+from services.mission.guard import GuardCounters, RequestGuard
 from services.mission.routers import faults, health, missions, robots, supervisor, telemetry
 from services.mission.routers.common import ApiError
 from services.mission.settings import MissionSettings
+from services.mission.stream import TelemetryHub
 
 log = logging.getLogger(__name__)
 API_PREFIX = "/api/v1"
@@ -76,6 +80,20 @@ def create_app(settings: MissionSettings, bridge: Bridge) -> FastAPI:
     )
     app.state.settings = settings
     app.state.bridge = bridge
+    app.state.guard_counters = GuardCounters()
+    app.state.hub = TelemetryHub(
+        lambda: telemetry.telemetry_frame(bridge).model_dump_json(),
+        max_clients=settings.ws_max_clients,
+        send_timeout_s=settings.ws_send_timeout_s,
+        origins=settings.ws_origins,
+    )
+    app.add_middleware(
+        RequestGuard,
+        max_body_bytes=settings.http_max_body_bytes,
+        token=settings.api_token.get_secret_value(),
+        api_prefix=API_PREFIX,
+        counters=app.state.guard_counters,
+    )
     app.add_exception_handler(ApiError, _api_error)
     app.add_exception_handler(RequestValidationError, _validation_error)
     for module in (missions, supervisor, faults, robots, telemetry, health):

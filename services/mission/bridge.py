@@ -18,10 +18,13 @@ Contract
 | goalreach/<id>/fault | out | Fault | injected faults |
 | goalreach/<id>/alive/mission | token | | while running |
 
-Zenoh callbacks only push into an :class:`~shared.bus.Inbox`; one worker thread applies the messages (the
-mission state machine of :mod:`services.mission.core`) and writes every change to SQLite before anything
-else can read it. HTTP requests run on other threads and share one lock with the worker, so a request and
-an event never interleave halfway.
+Zenoh callbacks only push into a :class:`~services.mission.inbox.BoundedInbox` (bounded, with per-topic
+drop counters); one worker thread applies the messages (the mission state machine of
+:mod:`services.mission.core`) and writes every change to SQLite before anything else can read it. HTTP
+requests run on other threads and share one lock with the worker, so a request and an event never
+interleave halfway. A new mission is committed to SQLite before it is published: once the API has answered
+201, the mission survives a crash whatever happens on the bus (an unpublished one is re-sent, see
+:meth:`Bridge.tick`).
 """
 
 from __future__ import annotations
@@ -49,6 +52,7 @@ from services.mission.core import (
     settle,
 )
 from services.mission.db import Database, FaultRow
+from services.mission.inbox import BoundedInbox
 from services.mission.schemas import (
     FaultCreate,
     MissionCreate,
@@ -57,7 +61,7 @@ from services.mission.schemas import (
     TriggerAtTime,
 )
 from services.mission.settings import MissionSettings
-from shared.bus import AliveSet, Bus, Inbox, Received
+from shared.bus import AliveSet, Bus, Received
 from shared.keys import Topic
 from shared.messages import (
     POSE_FAULTS,
@@ -91,6 +95,30 @@ TRAIL_MIN_STEP_M = 0.02
 REACTION_WINDOW_S = 120.0  # robot s after a fault in which supervisor transitions count as its reaction
 
 
+def check_mission_area(req: MissionCreate, area_m: float) -> None:
+    """Raise :class:`~services.mission.errors.Invalid` for a goal or safe site outside the mission area.
+
+    The area is abs(x), abs(y) <= ``area_m``.
+
+    The bus accepts points up to 1e4 m; the mission area is smaller so that the robot, its pose estimate and
+    the supervisor's brake and safe-return targets stay well inside what every message can carry, wherever
+    the robot is when it has to brake.
+    """
+    points: list[tuple[tuple[str | int, ...], float, float]] = [
+        (("body", "goals", i), g.x, g.y) for i, g in enumerate(req.goals)
+    ]
+    points.append((("body", "safe_site"), req.safe_site.x, req.safe_site.y))
+    for loc, x, y in points:
+        for axis, value in (("x", x), ("y", y)):
+            if abs(value) > area_m:
+                raise errors.Invalid(
+                    f"{value:g} m is outside the mission area: abs({axis}) must be at most {area_m:g} m "
+                    "(GOALREACH_MISSION_AREA_M)",
+                    (*loc, axis),
+                    errors.OUTSIDE_MISSION_AREA,
+                )
+
+
 def utc_now() -> str:
     return datetime.now(UTC).isoformat(timespec="microseconds")
 
@@ -118,7 +146,7 @@ class Bridge:
         self.events_version = 0
         self._lock = threading.RLock()
         self._changed = threading.Condition(self._lock)
-        self._inbox = Inbox()
+        self._inbox = BoundedInbox(settings.inbox_max)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._latest: dict[Topic, Latest] = {}
@@ -139,8 +167,7 @@ class Bridge:
             m.published_wall = now
             self._missions[m.id] = m
             log.info("resuming mission %s (%s)", m.id, m.state.value)
-        self.bus.subscribe_into(
-            self._inbox,
+        for topic in (
             Topic.SUPERVISOR,
             Topic.TRANSITION,
             Topic.GOAL_EVENT,
@@ -149,7 +176,8 @@ class Bridge:
             Topic.REFERENCE,
             Topic.COMMAND,
             Topic.TELEMETRY,
-        )
+        ):
+            self.bus.subscribe(topic, self._inbox.push)
         self.bus.watch_alive(self.alive.update, robot_id="*")
         self.bus.declare_alive()
         self._thread = threading.Thread(target=self._run, name="mission-bridge", daemon=True)
@@ -271,7 +299,8 @@ class Bridge:
     # -- requests (HTTP threads) -------------------------------------------------------------------
 
     def create_mission(self, req: MissionCreate) -> MissionRecord:
-        """Store a mission with its faults and hand it to the supervisor, or raise and store nothing."""
+        """Store a mission with its faults, then hand it to the supervisor; or raise and store nothing."""
+        check_mission_area(req, self.settings.mission_area_m)
         with self._changed:
             live = self._live()
             if live is not None:
@@ -310,16 +339,20 @@ class Bridge:
                 published_wall=self.clock(),
             )
             faults = [self._fault_for(f, m, ("body", "faults", i), robot_s) for i, f in enumerate(req.faults)]
+            m.fault_ids = [row.id for row, _ in faults]
             with self.db.transaction() as conn:
                 self.db.save_mission(m, conn)
                 for row, _ in faults:
                     self.db.add_fault(conn, row)
-                # Published inside the transaction: if the bus refuses, nothing is stored either.
+            # Committed first, published second: the supervisor never drives a mission this service could
+            # forget in a crash. If the bus refuses, the mission stays pending and tick() re-sends it.
+            self._missions[m.id] = m
+            try:
                 self._pub_goal.put(m.to_mission_goal(robot_s or 0.0))
                 for _, msg in faults:
                     self._pub_fault.put(msg)
-            m.fault_ids = [row.id for row, _ in faults]
-            self._missions[m.id] = m
+            except Exception:
+                log.exception("mission %s is stored but could not be published: it will be re-sent", m.id)
             self._bump()
             log.info("mission %s: %d goals sent to the supervisor", m.id, len(m.goals))
             return m
@@ -391,7 +424,8 @@ class Bridge:
             row, msg = self._fault_for(req, mission, ("body",), self.robot_time_s())
             with self.db.transaction() as conn:
                 self.db.add_fault(conn, row)
-                self._pub_fault.put(msg)
+            # Committed before it is published, as a mission is: a fault that acts is always on record.
+            self._pub_fault.put(msg)
             self._bump()
             log.info("fault %s (%s) injected: %s", row.id, row.kind, row.bus_trigger)
             return row
@@ -530,6 +564,10 @@ class Bridge:
     def recent_transitions(self, n: int = 10) -> list[tuple[int, Transition]]:
         with self._lock:
             return list(self._recent)[-n:]
+
+    def inbox_counters(self) -> dict[str, int]:
+        """The inbox's depth, high-water mark and messages dropped per topic since the start."""
+        return self._inbox.counters()
 
     def next_frame_seq(self) -> int:
         with self._lock:

@@ -1,9 +1,22 @@
 """SQLite persistence of the mission service: missions, goals and results, faults, transitions, events.
 
 One connection shared by the service's threads behind a lock; every write is one transaction, so a
-request is stored whole or not at all. The schema is versioned: :data:`MIGRATIONS` lists the scripts in
-order and :meth:`Database.migrate` applies the ones a file has not seen yet, so an old database file is
-upgraded in place and a restart loses nothing.
+request is stored whole or not at all.
+
+Durability: WAL with ``synchronous = FULL``, so every commit is on disk (fsync of the WAL) when
+:meth:`Database.transaction` returns: a mission the API answered 201 for survives a power cut, not only a
+killed process. (With NORMAL, WAL commits are durable only at the next checkpoint: a power cut can lose the
+last ones.) The price is one fsync per commit, and commits are rare: one per mission, control request,
+fault, transition, goal event and mission state change, none per pose.
+
+Retention: the event tables (transitions, goal events, fault events) are filled from the bus, so each keeps
+at most ``max_events`` rows (``GOALREACH_DB_MAX_EVENTS``) plus :data:`PRUNE_EVERY` - 1 between prunes: every
+:data:`PRUNE_EVERY` inserts, the oldest beyond ``max_events`` are deleted. Missions, their goals and faults
+are kept: only authenticated requests create them, one mission at a time.
+
+The schema is versioned: :data:`MIGRATIONS` lists the scripts in order and :meth:`Database.migrate`
+applies the ones a file has not seen yet, so an old database file is upgraded in place and a restart loses
+nothing.
 """
 
 from __future__ import annotations
@@ -26,6 +39,9 @@ from services.mission.core import (
     MissionState,
 )
 from shared.messages import FailurePolicy
+
+PRUNE_EVERY = 256
+EVENT_TABLES = ("transitions", "goal_events", "fault_events")
 
 MIGRATIONS: tuple[str, ...] = (
     """
@@ -162,7 +178,8 @@ class FaultRow:
 class Database:
     """The mission service's SQLite file (``:memory:`` for a throwaway one)."""
 
-    def __init__(self, path: Path | str) -> None:
+    def __init__(self, path: Path | str, max_events: int = 100_000) -> None:
+        self.max_events = max_events
         path_str = str(path)
         if path_str != ":memory:":
             Path(path_str).parent.mkdir(parents=True, exist_ok=True)
@@ -176,8 +193,9 @@ class Database:
         self._conn.execute("PRAGMA foreign_keys = ON")
         if path_str != ":memory:":
             # WAL: readers never wait for the writer, and a killed process leaves a consistent file.
+            # FULL: a commit is on disk before it returns (module docstring, "Durability").
             self._conn.execute("PRAGMA journal_mode = WAL")
-            self._conn.execute("PRAGMA synchronous = NORMAL")
+            self._conn.execute("PRAGMA synchronous = FULL")
         self.migrate()
 
     def close(self) -> None:
@@ -195,6 +213,15 @@ class Database:
                 self._conn.execute("ROLLBACK")
                 raise
             self._conn.execute("COMMIT")
+
+    def _pruned(self, conn: sqlite3.Connection, table: str, row_id: int) -> int:
+        """Keep ``table`` within ``max_events`` rows (module docstring, "Retention"); returns ``row_id``."""
+        if table not in EVENT_TABLES:
+            raise ValueError(f"{table} is not an event table")
+        if row_id % PRUNE_EVERY == 0 and row_id > self.max_events:
+            # Ids only grow (AUTOINCREMENT), so the newest max_events rows are the ids above this one.
+            conn.execute(f"DELETE FROM {table} WHERE id <= ?", (row_id - self.max_events,))
+        return row_id
 
     def _query(self, sql: str, params: Sequence[Any] = ()) -> list[sqlite3.Row]:
         with self._lock:
@@ -365,7 +392,7 @@ class Database:
                 received_at,
             ),
         )
-        return int(cur.lastrowid or 0)
+        return self._pruned(conn, "transitions", int(cur.lastrowid or 0))
 
     def last_transition_id(self) -> int:
         row = self._query("SELECT MAX(id) FROM transitions")[0]
@@ -414,7 +441,7 @@ class Database:
         return [_transition(r) for r in rows]
 
     def add_goal_event(self, conn: sqlite3.Connection, robot_id: str, e: Any, received_at: str) -> None:
-        conn.execute(
+        cur = conn.execute(
             """
             INSERT INTO goal_events (robot_id, mission_id, goal_index, is_safe_site, status, final_x,
                                      final_y, error_m, stamp_s, received_at)
@@ -433,6 +460,7 @@ class Database:
                 received_at,
             ),
         )
+        self._pruned(conn, "goal_events", int(cur.lastrowid or 0))
 
     # -- faults ------------------------------------------------------------------------------------
 
@@ -465,11 +493,12 @@ class Database:
     def add_fault_event(
         self, conn: sqlite3.Connection, fault_id: str, service: str, action: str, stamp_s: float, at: str
     ) -> None:
-        conn.execute(
+        cur = conn.execute(
             "INSERT INTO fault_events (fault_id, service, action, stamp_s, received_at) "
             "VALUES (?, ?, ?, ?, ?)",
             (fault_id, service, action, stamp_s, at),
         )
+        self._pruned(conn, "fault_events", int(cur.lastrowid or 0))
 
     def get_fault(self, fault_id: str) -> FaultRow | None:
         rows = self._query("SELECT * FROM faults WHERE id = ?", (fault_id,))

@@ -3,12 +3,13 @@
 The settings and the bridge are built once in ``main`` (or by a test) and handed to
 :func:`services.mission.app.create_app`, which keeps them on ``app.state``; nothing here reads the
 environment. Authentication: every mutating endpoint declares :data:`TokenDep`, which wants
-``Authorization: Bearer <GOALREACH_API_TOKEN>``: a missing token is 401, a wrong one 403.
+``Authorization: Bearer <GOALREACH_API_TOKEN>``: a missing token is 401, a wrong one 403. The same check
+runs earlier in :class:`services.mission.guard.RequestGuard`, before the body is read; the dependency stays
+so that the OpenAPI schema shows the security scheme and a route never depends on the middleware alone.
 """
 
 from __future__ import annotations
 
-import hmac
 from typing import Annotated
 
 from fastapi import Depends, Request, status
@@ -16,6 +17,7 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from services.mission import errors
 from services.mission.bridge import Bridge
+from services.mission.guard import INVALID_TOKEN_MESSAGE, MISSING_TOKEN_MESSAGE, TokenCheck, bearer_check
 from services.mission.routers.common import ApiError
 from services.mission.settings import MissionSettings
 
@@ -39,18 +41,17 @@ BridgeDep = Annotated[Bridge, Depends(get_bridge)]
 def require_token(
     settings: SettingsDep, credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]
 ) -> None:
-    if credentials is None or not credentials.credentials:
+    header = f"Bearer {credentials.credentials}" if credentials is not None else None
+    check = bearer_check(header, settings.api_token.get_secret_value())
+    if check is TokenCheck.MISSING:
         raise ApiError(
             status.HTTP_401_UNAUTHORIZED,
             errors.MISSING_TOKEN,
-            "this endpoint needs the header 'Authorization: Bearer <GOALREACH_API_TOKEN>'",
+            MISSING_TOKEN_MESSAGE,
             headers={"WWW-Authenticate": "Bearer"},
         )
-    expected = settings.api_token.get_secret_value().encode()
-    if not hmac.compare_digest(credentials.credentials.encode(), expected):
-        raise ApiError(
-            status.HTTP_403_FORBIDDEN, errors.INVALID_TOKEN, "the bearer token is not this service's"
-        )
+    if check is TokenCheck.WRONG:
+        raise ApiError(status.HTTP_403_FORBIDDEN, errors.INVALID_TOKEN, INVALID_TOKEN_MESSAGE)
 
 
 TokenDep = Annotated[None, Depends(require_token)]

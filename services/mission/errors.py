@@ -41,9 +41,10 @@ class Invalid(MissionServiceError):
 
     detail = "invalid"
 
-    def __init__(self, message: str, loc: tuple[str | int, ...]) -> None:
+    def __init__(self, message: str, loc: tuple[str | int, ...], kind: str = "value_error") -> None:
         super().__init__(message)
         self.loc = loc
+        self.kind = kind  # the ``type`` of the field error in the 422 body
 
 
 # Stable detail strings.
@@ -64,3 +65,7 @@ FAULT_TARGET_UNAVAILABLE = "fault_target_unavailable"
 MISSING_TOKEN = "missing_token"
 INVALID_TOKEN = "invalid_token"
 CANCEL_REJECTED = "cancel_rejected"
+BODY_TOO_LARGE = "body_too_large"
+OUTSIDE_MISSION_AREA = "outside_mission_area"
+ORIGIN_NOT_ALLOWED = "origin_not_allowed"
+TOO_MANY_CLIENTS = "too_many_clients"

@@ -312,6 +312,10 @@ class HealthPublic(_Out):
     robot_id: str
     clock: str
     speed: float
+    counters: dict[str, int] = Field(
+        default_factory=dict,
+        description="what the limits refused or dropped since the start (HTTP, WebSocket, bus inbox)",
+    )
 
 
 class ReadyPublic(_Out):
@@ -366,6 +370,11 @@ class TelemetryFrame(_Out):
     recent_transitions: list[TransitionBrief] = Field(
         description="the latest transitions, oldest first: a mode held for one frame is not missed"
     )
+
+
+class TicketPublic(_Out):
+    ticket: str = Field(description="pass as ?ticket= to WS /api/v1/telemetry/ws; good for one connection")
+    expires_in_s: float = Field(description="wall s it stays valid")
 
 
 class TrailPublic(_Out):

@@ -93,9 +93,20 @@ class MissionService:
 
 
 def start_mission_service(
-    group: ProcessGroup, endpoint: str, db_path: Path, port: int | None = None, **settings: object
+    group: ProcessGroup,
+    endpoint: str,
+    db_path: Path,
+    port: int | None = None,
+    *,
+    extra_env: dict[str, str] | None = None,
+    log_path: Path | None = None,
+    **settings: object,
 ) -> MissionService:
-    """Start ``python -m services.mission`` and wait until it answers."""
+    """Start ``python -m services.mission`` and wait until it answers.
+
+    ``extra_env`` adds or overrides variables (``GOALREACH_API_TOKEN: ""`` leaves the token unset);
+    ``log_path`` sends the service's output to a file instead of the test's.
+    """
     port = port or free_port()
     env = {
         **os.environ,
@@ -103,8 +114,9 @@ def start_mission_service(
         "GOALREACH_API_TOKEN": TOKEN,
         "GOALREACH_HTTP_PORT": str(port),
         "GOALREACH_DB_PATH": str(db_path),
+        **(extra_env or {}),
     }
-    proc = group.start("mission", service_argv("mission"), env)
+    proc = group.start("mission", service_argv("mission"), env, str(log_path) if log_path else None)
     base = f"http://127.0.0.1:{port}"
     client = httpx.Client(base_url=base, timeout=10.0)
 

@@ -236,7 +236,8 @@ def test_robots_are_listed_from_liveliness(api_stack) -> None:
 def test_telemetry_websocket_streams_frames_at_least_at_10_hz(api_stack) -> None:
     svc, _ = api_stack
     frames = []
-    with connect(f"ws://127.0.0.1:{svc.port}/api/v1/telemetry/ws", open_timeout=10) as ws:
+    url = f"ws://127.0.0.1:{svc.port}/api/v1/telemetry/ws"
+    with connect(url, open_timeout=10, additional_headers=AUTH) as ws:
         t0 = time.monotonic()
         while time.monotonic() - t0 < 2.0:
             frames.append(json.loads(ws.recv(timeout=2.0)))

@@ -131,12 +131,20 @@ def test_real_stack_dashboard_shows_brake_then_safe_return_after_a_fault(real_st
         try:
             page = browser.new_page(viewport={"width": 1400, "height": 1000})
             page.goto(svc.base_url + "/", timeout=30_000)
-            page.wait_for_selector('#link[data-state="up"]', timeout=20_000)
+            # Without the token the page only polls; with it, it opens the live stream.
+            page.wait_for_selector('#link[data-state="polling"]', timeout=20_000)
             page.fill("#token", TOKEN)
+            page.dispatch_event("#token", "change")
+            page.wait_for_selector('#link[data-state="up"]', timeout=20_000)
             r = svc.post("/api/v1/missions", {"goals": [{"x": 0.0, "y": 4.0}]})
             assert r.status_code == 201, r.text
             mid = r.json()["id"]
-            wait_until(lambda: svc.get("/api/v1/telemetry").json()["reference"]["v"] > 0.05, 120.0, "moving")
+            # The reference is null until the planner has answered a pose.
+            wait_until(
+                lambda: (svc.get("/api/v1/telemetry").json()["reference"] or {}).get("v", 0.0) > 0.05,
+                120.0,
+                "moving",
+            )
             page.select_option("#fault-kind", "pose_jump")
             page.fill("#fault-magnitude", "0.5")
             page.fill("#fault-duration", "0.25")

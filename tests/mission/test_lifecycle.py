@@ -15,7 +15,7 @@ from websockets.sync.client import connect
 
 from services.mission.settings import MissionSettings
 from shared.settings import SettingsError
-from tests.mission.conftest import start_mission_service, start_router, wait_until
+from tests.mission.conftest import AUTH, start_mission_service, start_router, wait_until
 
 pytestmark = pytest.mark.integration
 GOALS = [{"x": 0.0, "y": 1.5}, {"x": 1.2, "y": 2.4}, {"x": 0.0, "y": 3.0}]
@@ -110,7 +110,8 @@ def test_requests_needing_a_missing_service_get_503_and_store_nothing(group, tmp
 def test_sigterm_stops_the_service_promptly_with_a_dashboard_connected(group, tmp_path) -> None:
     endpoint = start_router(group)
     svc = start_mission_service(group, endpoint, tmp_path / "mission.sqlite3")
-    with connect(f"ws://127.0.0.1:{svc.port}/api/v1/telemetry/ws", open_timeout=10) as ws:
+    url = f"ws://127.0.0.1:{svc.port}/api/v1/telemetry/ws"
+    with connect(url, open_timeout=10, additional_headers=AUTH) as ws:
         ws.recv(timeout=5.0)
         t0 = time.monotonic()
         svc.proc.send_signal(signal.SIGTERM)

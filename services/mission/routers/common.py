@@ -53,7 +53,7 @@ def http_errors() -> Iterator[None]:
     except errors.Invalid as exc:
         raise ApiError(
             status.HTTP_422_UNPROCESSABLE_CONTENT,
-            [{"loc": list(exc.loc), "msg": str(exc), "type": "value_error"}],
+            [{"loc": list(exc.loc), "msg": str(exc), "type": exc.kind}],
             f"{'.'.join(str(p) for p in exc.loc)}: {exc}",
         ) from exc
     except errors.MissionServiceError as exc:

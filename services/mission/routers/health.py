@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import sqlite3
+from dataclasses import asdict
 
-from fastapi import APIRouter, Response, status
+from fastapi import APIRouter, Request, Response, status
 
 from services.mission.bridge import STATE_FRESH_S
 from services.mission.deps import BridgeDep, SettingsDep
@@ -13,10 +14,15 @@ from services.mission.schemas import HealthPublic, ReadyPublic
 router = APIRouter(tags=["health"])
 
 
-@router.get("/health", summary="Liveness: the service answers")
-def health(settings: SettingsDep) -> HealthPublic:
+@router.get("/health", summary="Liveness: the service answers; what the limits refused or dropped")
+def health(settings: SettingsDep, bridge: BridgeDep, request: Request) -> HealthPublic:
     clock = settings.common.clock
-    return HealthPublic(status="ok", robot_id=settings.common.robot_id, clock=clock.mode, speed=clock.speed)
+    counters = {f"http_{k}": v for k, v in asdict(request.app.state.guard_counters).items()}
+    counters.update({f"ws_{k}": v for k, v in asdict(request.app.state.hub.counters).items()})
+    counters.update({f"inbox_{k}": v for k, v in bridge.inbox_counters().items()})
+    return HealthPublic(
+        status="ok", robot_id=settings.common.robot_id, clock=clock.mode, speed=clock.speed, counters=counters
+    )
 
 
 @router.get(

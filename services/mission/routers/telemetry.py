@@ -3,6 +3,7 @@
 The WebSocket sends one :class:`~services.mission.schemas.TelemetryFrame` as JSON every 1/hz wall seconds
 (``hz`` from 10 to 50, default ``GOALREACH_TELEMETRY_HZ``), whatever the robot clock does: in lockstep or
 at a speed-up the frames carry the newest data, so the dashboard behaves the same in every clock mode.
+Who may connect, how many, and how slow clients are handled: :mod:`services.mission.stream`.
 """
 
 from __future__ import annotations
@@ -12,12 +13,24 @@ import logging
 import time
 from typing import Annotated
 
-from fastapi import APIRouter, Query, WebSocket, WebSocketDisconnect
+from fastapi import APIRouter, Query, Request, WebSocket, WebSocketDisconnect, status
+from fastapi.responses import JSONResponse
 
+from services.mission import errors
 from services.mission.bridge import Bridge
-from services.mission.deps import BridgeDep
+from services.mission.deps import BridgeDep, TokenDep
+from services.mission.guard import INVALID_TOKEN_MESSAGE, TokenCheck, bearer_check
 from services.mission.public import supervisor_public
-from services.mission.schemas import PosePublic, SpeedPublic, TelemetryFrame, TrailPublic, TransitionBrief
+from services.mission.routers.common import error_responses
+from services.mission.schemas import (
+    PosePublic,
+    SpeedPublic,
+    TelemetryFrame,
+    TicketPublic,
+    TrailPublic,
+    TransitionBrief,
+)
+from services.mission.stream import TICKET_TTL_S, TelemetryHub
 from shared.keys import Topic
 from shared.messages import Command, Pose, Reference, Telemetry
 
@@ -75,18 +88,87 @@ def trail(bridge: BridgeDep) -> TrailPublic:
     return TrailPublic(points=[[t, x, y] for t, x, y in bridge.trail()])
 
 
+@router.post(
+    "/ticket",
+    status_code=status.HTTP_201_CREATED,
+    responses=error_responses(401, 403),
+    summary="A one-time ticket for the telemetry WebSocket (browsers cannot send the token on it)",
+)
+def ticket(request: Request, _: TokenDep) -> TicketPublic:
+    hub: TelemetryHub = request.app.state.hub
+    return TicketPublic(ticket=hub.issue_ticket(), expires_in_s=TICKET_TTL_S)
+
+
+async def _deny(websocket: WebSocket, status_code: int, detail: str, message: str) -> None:
+    """Refuse before the handshake: an HTTP answer where the server can send one, else close 1008."""
+    body = JSONResponse({"detail": detail, "message": message}, status_code=status_code)
+    if "websocket.http.response" in websocket.scope.get("extensions", {}):
+        await websocket.send_denial_response(body)
+    else:
+        await websocket.close(code=1008, reason=detail)
+
+
 @router.websocket("/ws")
 async def telemetry_ws(
-    websocket: WebSocket, hz: Annotated[float | None, Query(ge=10.0, le=50.0)] = None
+    websocket: WebSocket,
+    hz: Annotated[float | None, Query(ge=10.0, le=50.0)] = None,
+    ticket: Annotated[str | None, Query(max_length=64)] = None,
 ) -> None:
-    bridge: Bridge = websocket.app.state.bridge
-    period_s = 1.0 / (hz or websocket.app.state.settings.telemetry_hz)
+    hub: TelemetryHub = websocket.app.state.hub
+    settings = websocket.app.state.settings
+    headers = websocket.headers
+    if not hub.origin_allowed(headers.get("origin"), headers.get("host"), websocket.url.scheme == "wss"):
+        hub.counters.refused_origin += 1
+        await _deny(
+            websocket,
+            status.HTTP_403_FORBIDDEN,
+            errors.ORIGIN_NOT_ALLOWED,
+            f"Origin {headers.get('origin')!r} is neither this page's nor in GOALREACH_WS_ORIGINS",
+        )
+        return
+    check = bearer_check(headers.get("authorization"), settings.api_token.get_secret_value())
+    if check is not TokenCheck.OK and not (ticket is not None and hub.redeem(ticket)):
+        hub.counters.refused_auth += 1
+        if check is TokenCheck.WRONG:
+            await _deny(websocket, status.HTTP_403_FORBIDDEN, errors.INVALID_TOKEN, INVALID_TOKEN_MESSAGE)
+        else:
+            await _deny(
+                websocket,
+                status.HTTP_401_UNAUTHORIZED,
+                errors.MISSING_TOKEN,
+                "the telemetry stream needs 'Authorization: Bearer <GOALREACH_API_TOKEN>' or a fresh "
+                "?ticket= from POST /api/v1/telemetry/ticket",
+            )
+        return
+    if not hub.try_admit():
+        await _deny(
+            websocket,
+            status.HTTP_503_SERVICE_UNAVAILABLE,
+            errors.TOO_MANY_CLIENTS,
+            f"{hub.max_clients} telemetry clients are connected already (GOALREACH_WS_MAX_CLIENTS)",
+        )
+        return
+    try:
+        await _stream(websocket, hub, 1.0 / (hz or settings.telemetry_hz))
+    finally:
+        hub.release()
+
+
+async def _stream(websocket: WebSocket, hub: TelemetryHub, period_s: float) -> None:
     await websocket.accept()
     next_at = time.monotonic()
     try:
         while True:
-            await websocket.send_text(telemetry_frame(bridge).model_dump_json())
-            # Absolute schedule: the rate does not drift with the time each frame takes to build.
+            text = await hub.frame_text()
+            try:
+                await asyncio.wait_for(websocket.send_text(text), hub.send_timeout_s)
+            except TimeoutError:
+                # Its buffers are full: it reads slower than we send. Waiting would only hold a slot and
+                # memory for a client that cannot keep up; the others never waited for it.
+                hub.dropped_slow()
+                return
+            # Absolute schedule: the rate does not drift with the time each frame takes to build; a late
+            # client skips the frames it missed instead of receiving a burst.
             next_at += period_s
             delay = next_at - time.monotonic()
             if delay < -period_s:
