@@ -2,11 +2,14 @@
 
 Every service opens its session with :func:`open_session` and talks through :class:`Bus`, which encodes
 and decodes the message models of :mod:`shared.messages` on the keys of :mod:`shared.keys`. A payload
-that fails validation is logged (rate-limited) and dropped; it never reaches a service's core.
+larger than its topic's cap (:data:`MAX_PAYLOAD_BYTES`) is dropped before it is parsed; one that fails
+validation is dropped after; both are counted (:class:`BusStats`) and logged (rate-limited), and neither
+reaches a service's core.
 
-Zenoh runs subscriber callbacks on its own threads. Our callbacks only decode and hand the message on
-(usually into an :class:`Inbox` that the service's single worker thread drains), so no service logic runs
-on a Zenoh thread and no callback blocks.
+Zenoh runs subscriber callbacks on its own threads. Services handle their messages in those callbacks under
+one lock per service (:class:`CallbackGate`), which also catches what a handler raises: the service's
+fallback then publishes its safe output, so an exception never silently drops a command (README, "Fail
+safe"). Test-side consumers hand messages into a bounded :class:`Inbox` instead.
 """
 
 from __future__ import annotations
@@ -45,6 +48,39 @@ EVENT_TOPICS = frozenset(
 
 M = TypeVar("M", bound=Message)
 
+# Largest payload accepted per topic, checked before parsing (issue 15: a flood of huge junk must cost a
+# length check, not a parse). The biggest real messages are a 1000-goal mission (about 60 kB) and a wheel
+# command with its telemetry (about 0.7 kB); everything else is a few hundred bytes.
+DEFAULT_MAX_PAYLOAD_BYTES = 8 * 1024
+MAX_PAYLOAD_BYTES: dict[Topic, int] = {Topic.MISSION_GOAL: 128 * 1024}
+# diag/ping echoes: a round-trip probe needs a few bytes, never megabytes.
+MAX_PING_BYTES = 1024
+MAX_MESSAGE_BYTES = 4 * 1024 * 1024  # Zenoh's reassembly limit per message, every session
+
+
+def max_payload_bytes(topic: Topic) -> int:
+    return MAX_PAYLOAD_BYTES.get(topic, DEFAULT_MAX_PAYLOAD_BYTES)
+
+
+class BusStats:
+    """Per-topic counters of what a bus received and dropped (thread-safe enough: one ``+=`` per event)."""
+
+    def __init__(self) -> None:
+        self.received: dict[str, int] = {}
+        self.oversize: dict[str, int] = {}
+        self.malformed: dict[str, int] = {}
+
+    @staticmethod
+    def _bump(table: dict[str, int], topic: str) -> None:
+        table[topic] = table.get(topic, 0) + 1
+
+    def as_dict(self) -> dict[str, dict[str, int]]:
+        return {
+            "received": dict(self.received),
+            "oversize": dict(self.oversize),
+            "malformed": dict(self.malformed),
+        }
+
 
 def zenoh_config(bus: BusSettings) -> zenoh.Config:
     """Build a ``zenoh.Config`` from bus settings: optional file first, then mode, endpoints, scouting."""
@@ -63,6 +99,9 @@ def zenoh_config(bus: BusSettings) -> zenoh.Config:
     if listen:
         conf.insert_json5("listen/endpoints", json.dumps(listen))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(bus.multicast_scouting))
+    # Zenoh reassembles messages of up to 1 GiB by default: a flood of huge fragments would make every
+    # session hold that much. The largest message of the contract is a stereo pair (0.6 MB).
+    conf.insert_json5("transport/link/rx/max_message_size", json.dumps(MAX_MESSAGE_BYTES))
     return conf
 
 
@@ -95,6 +134,19 @@ class _RateLimitedLog:
             self._last[kind] = now
             count = self._count[kind]
         log.warning("dropped message (%d so far): %s", count, text)
+
+    def event(self, kind: str, text: str, exc: BaseException | None = None) -> None:
+        """Like :meth:`warn` for errors: the first of each kind with its traceback, then summaries."""
+        now = time.monotonic()
+        with self._lock:
+            self._count[kind] = self._count.get(kind, 0) + 1
+            last = self._last.get(kind)
+            if last is not None and now - last < self._period_s:
+                return
+            first = last is None
+            self._last[kind] = now
+            count = self._count[kind]
+        log.error("%s (%d so far)", text, count, exc_info=exc if first else None)
 
 
 class Recorder:
@@ -226,12 +278,17 @@ class Inbox:
     which froze a real-time robot loop once. ``Lock.acquire`` under ``Condition.wait`` clamps it correctly.
     """
 
-    def __init__(self) -> None:
-        self._items: deque[Any] = deque()
+    def __init__(self, maxlen: int = 100_000) -> None:
+        # Bounded: a flood fills it to ``maxlen`` and then drops the oldest (counted in ``dropped``) instead
+        # of growing without limit.
+        self._items: deque[Any] = deque(maxlen=maxlen)
         self._ready = threading.Condition(threading.Lock())
+        self.dropped = 0
 
     def push(self, item: Any) -> None:
         with self._ready:
+            if len(self._items) == self._items.maxlen:
+                self.dropped += 1
             self._items.append(item)
             self._ready.notify()
 
@@ -265,17 +322,40 @@ class CallbackGate:
     ``lock`` is a condition, so the service's thread can wait on it for timeouts.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, on_error: Callable[[Received, Exception], None] | None = None) -> None:
         self.lock = threading.Condition(threading.Lock())
         self.closed = False  # set under the lock
+        self.on_error = on_error
+        self.errors = 0  # handler exceptions caught
+        self.fallback_errors = 0  # exceptions of the fallback itself
+        self._log = _RateLimitedLog()
 
     def wrap(self, handle: Callable[[Received], None]) -> Callable[[Received], None]:
         def on_message(item: Received) -> None:
             with self.lock:
                 if not self.closed:
-                    handle(item)
+                    self.call(handle, item)
 
         return on_message
+
+    def call(self, handle: Callable[[Received], None], item: Received) -> None:
+        """Run ``handle(item)`` (the caller holds the lock); an exception is counted, logged and answered by
+        the service's fallback (its safe output), never passed to Zenoh's thread where it would vanish."""
+        try:
+            handle(item)
+        except Exception as exc:  # noqa: BLE001 - any failure of a core must end in the safe output
+            self.errors += 1
+            self._log.event(
+                f"handler:{item.topic.value}",
+                f"handler for {item.topic.value} raised {type(exc).__name__}: {exc}",
+                exc,
+            )
+            if self.on_error is not None:
+                try:
+                    self.on_error(item, exc)
+                except Exception as exc2:  # noqa: BLE001 - the last line of defence must not raise either
+                    self.fallback_errors += 1
+                    self._log.event("fallback", f"fallback raised {type(exc2).__name__}: {exc2}", exc2)
 
     def close(self) -> None:
         """Stop the callbacks (from a thread that does not hold the lock)."""
@@ -295,6 +375,7 @@ class Bus:
         self.recorder = recorder
         self._entities: list[Any] = []
         self._drops = _RateLimitedLog()
+        self.stats = BusStats()
 
     # -- publishing --------------------------------------------------------------------------------
 
@@ -325,15 +406,26 @@ class Bus:
         key_expr = f"goalreach/{rid}/{topic.value}" if rid == "*" else key(rid, topic)
 
         timing = self.recorder if self.recorder is not None and self.recorder.timing else None
+        limit = max_payload_bytes(topic)
+        stats = self.stats
+        name = topic.value
 
         def callback(sample: zenoh.Sample) -> None:
             entered = time.perf_counter() if timing is not None else 0.0
+            payload = sample.payload
+            size = len(payload)
+            if size > limit:
+                BusStats._bump(stats.oversize, name)
+                self._drops.warn(f"{name}:size", f"{sample.key_expr}: {size} bytes > cap {limit}")
+                return
             try:
                 sender, _ = parse_key(str(sample.key_expr))
-                msg = decode(model, sample.payload.to_bytes())
+                msg = decode(model, payload.to_bytes())
             except (MessageError, ValueError) as exc:
-                self._drops.warn(topic.value, f"{sample.key_expr}: {exc}")
+                BusStats._bump(stats.malformed, name)
+                self._drops.warn(name, f"{sample.key_expr}: {exc}")
                 return
+            BusStats._bump(stats.received, name)
             if timing is not None:
                 timing.mark("rcv", topic, msg.stamp_s, entered)
             on_message(Received(topic, sender, msg))
@@ -354,9 +446,12 @@ class Bus:
         base = f"goalreach/{self.robot_id}/diag"
         pong = self.session.declare_publisher(f"{base}/pong/{self.service}", express=True)
         # Echoing is a single non-blocking put, so it is done on Zenoh's thread to measure the bus alone.
-        sub = self.session.declare_subscriber(
-            f"{base}/ping/{self.service}", lambda sample: pong.put(sample.payload.to_bytes())
-        )
+        # Only small probes are echoed: an echo of anything is an amplifier for whoever floods it.
+        def echo(sample: zenoh.Sample) -> None:
+            if len(sample.payload) <= MAX_PING_BYTES:
+                pong.put(sample.payload.to_bytes())
+
+        sub = self.session.declare_subscriber(f"{base}/ping/{self.service}", echo)
         self._entities.extend([pong, sub])
 
     def declare_alive(self) -> zenoh.LivelinessToken:

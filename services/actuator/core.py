@@ -131,6 +131,11 @@ class ActuatorCore:
             self.u_ff = cached
         self.E_m, self.O_m = float(E_m), float(O_m)
 
+    def hold(self) -> None:
+        """Hold still with no barrier term, as before the first command."""
+        self.set_command(0.0, 0.0, 0.0, 1.0)
+        self.E_m, self.O_m = None, None
+
     def step(self, measured_mps: Sequence[float] | Array) -> ActuatorOutput:
         """One control tick on the measured rim speeds; returns the commands and the law's internals."""
         meas = np.asarray(measured_mps, dtype=np.float64)

@@ -13,14 +13,20 @@ Contract
 Settings: the common ``GOALREACH_*`` settings (robot id, bus, clock mode, lockstep timeout, profile); the
 maps come from ``services/actuator/artifacts`` unless ``--maps`` names another directory.
 
-Behaviour: every wheel state is answered by exactly one wheel command carrying the same ``stamp_s``. The
-latest command is kept (u_FF is recomputed only when it changes); before any command the wheels are held
-still (v_d = 0, no barrier term). Lockstep (the wheel state says so, or ``clock.mode == "lockstep"``): at a
-camera-frame tick (a stamp that is a multiple of the supervisor period T_s = 0.05 s), if a ``supervisor``
-token is alive, the answer waits (at most half of ``lockstep_timeout_s`` of wall time, so that it still
-reaches the robot before the robot's own timeout) for a command stamped at or after that tick, so the
-reference derived from that frame is the one applied; otherwise it answers at once. Real-time: it answers
-at once with the latest command. Malformed messages never get here (the bus layer drops them).
+Behaviour: every wheel state is answered by exactly one wheel command carrying the same ``stamp_s``. What
+is applied comes from :class:`services.actuator.guard.CommandGuard`: the supervisor's latest command while it
+is fresh (at most 3 T_s old in robot time), the paper's bounded deceleration once it is stale, never a
+command older than that; before any command the wheels are held still (v_d = 0, no barrier term). Wheel
+states are checked against the robot clock (:class:`shared.stamps.StampGuard`): one that goes backwards or
+jumps far ahead is dropped, and a new robot epoch (a robot restart) resets the law and forgets the command.
+An exception of the core is caught, counted, and answered with neutral drive commands (u = 0).
+
+Lockstep (the wheel state says so, or ``clock.mode == "lockstep"``): at a camera-frame tick (a stamp that
+is a multiple of the supervisor period T_s = 0.05 s), if a ``supervisor`` token is alive, the answer
+waits (at most half of ``lockstep_timeout_s`` of wall time, so that it still reaches the robot before the
+robot's own timeout) for a command stamped at or after that tick, so the reference derived from that frame
+is the one applied; otherwise it answers at once. Real-time: it answers at once with the latest command.
+Malformed messages never get here (the bus layer drops them).
 
 Threads: wheel states and commands are handled in the Zenoh callbacks themselves, under one lock, and the
 answer is published from there: a hand-off to a worker thread cost a thread wake-up on every tick of the
@@ -38,11 +44,13 @@ import time
 from dataclasses import dataclass
 
 from services.actuator.core import ActuatorCore, ActuatorOutput
+from services.actuator.guard import CommandGuard, GuardedCommand, GuardStatus
 from shared.bus import AliveSet, Bus, CallbackGate, Received
 from shared.geometry import sides_to_body
 from shared.keys import Topic
-from shared.messages import ActuatorTelemetry, Command, Telemetry, WheelCmd, WheelState
+from shared.messages import N_WHEELS, ActuatorTelemetry, Command, Telemetry, WheelCmd, WheelState
 from shared.settings import Settings
+from shared.stamps import StampGuard, StampVerdict, max_rate_for
 
 log = logging.getLogger(__name__)
 STAMP_TOL_S = 1e-6
@@ -55,6 +63,10 @@ class ActuatorNodeStats:
     commands: int = 0
     lockstep_waits: int = 0
     lockstep_timeouts: int = 0
+    stale_ticks: int = 0  # wheel states answered with the actuator's own brake
+    states_rejected: int = 0  # wheel states whose stamp went backwards or far ahead
+    robot_restarts: int = 0
+    errors: int = 0  # core exceptions answered with neutral commands
 
 
 def is_frame_tick(stamp_s: float, period_s: float) -> bool:
@@ -73,11 +85,14 @@ class ActuatorNode:
         self.alive = AliveSet()
         self.stats = ActuatorNodeStats()
         self.command: Command | None = None
-        self._gate = CallbackGate()
+        self.guard = CommandGuard(core.params.supervisor)
+        self.clock = StampGuard(max_rate_for(settings.clock.mode, settings.clock.speed))
+        self._gate = CallbackGate(on_error=self._on_error)
         self._lock = self._gate.lock
         # A frame-tick wheel state waiting for its command, and the wall time it stops waiting.
         self._parked: WheelState | None = None
         self._parked_until = 0.0
+        self._fresh_before = True
         self._pub_cmd = bus.publisher(Topic.WHEEL_CMD)
         self._pub_telemetry = bus.publisher(Topic.TELEMETRY)
         bus.subscribe(Topic.COMMAND, self._gate.wrap(self.handle))
@@ -88,6 +103,9 @@ class ActuatorNode:
     def _on_alive(self, robot_id: str, service: str, alive: bool) -> None:
         self.alive.update(robot_id, service, alive)
         with self._lock:
+            if service == "supervisor" and not alive and robot_id == self.bus.robot_id:
+                log.warning("the supervisor left: braking with the bounded deceleration")
+                self.guard.expire()
             # A parked state stops waiting for a supervisor that went away.
             if self._parked is not None and not self._supervisor_alive():
                 self._release_parked()
@@ -101,12 +119,26 @@ class ActuatorNode:
         """Apply one message (a command, or a wheel state to answer); the caller holds the lock."""
         msg = item.msg
         if isinstance(msg, Command):
-            self._apply_command(msg)
+            if not self._apply_command(msg):
+                return
             parked = self._parked
             if parked is not None and msg.stamp_s >= parked.stamp_s - STAMP_TOL_S:
                 self._parked = None
                 self._answer(parked)
         elif isinstance(msg, WheelState):
+            verdict = self.clock.check(msg.stamp_s, msg.epoch, time.monotonic())
+            if verdict in (StampVerdict.BACKWARDS, StampVerdict.FUTURE):
+                self.stats.states_rejected += 1
+                log.warning("wheel state at %.3f s dropped: %s of robot time", msg.stamp_s, verdict.value)
+                return
+            if verdict == StampVerdict.RESET:
+                # A new robot session: nothing of the old one may reach the new robot.
+                self.stats.robot_restarts += 1
+                log.warning("robot restarted (epoch %d): law reset, command forgotten", msg.epoch)
+                self._parked = None
+                self.core.reset()
+                self.guard.reset()
+                self.command = None
             if self._parked is not None:
                 # The robot moved on without our answer (its own timeout): answer the parked state late
                 # rather than never, with the latest command.
@@ -123,10 +155,14 @@ class ActuatorNode:
             else:
                 self._answer(msg)
 
-    def _apply_command(self, cmd: Command) -> None:
-        self.command = cmd
-        self.stats.commands += 1
-        self.core.set_command(cmd.v_mps, cmd.omega_radps, cmd.E_m, cmd.O_m)
+    def _apply_command(self, cmd: Command) -> bool:
+        taken = self.guard.offer(
+            GuardedCommand(cmd.stamp_s, cmd.v_mps, cmd.omega_radps, cmd.E_m, cmd.O_m, cmd.mode)
+        )
+        if taken:
+            self.command = cmd
+            self.stats.commands += 1
+        return taken
 
     def _release_parked(self) -> None:
         parked, self._parked = self._parked, None
@@ -142,9 +178,31 @@ class ActuatorNode:
         return self._supervisor_alive()
 
     def _answer(self, state: WheelState) -> None:
+        applied = self.guard.at(state.stamp_s)
+        if applied.status == GuardStatus.STALE:
+            if self.stats.stale_ticks == 0 or self._fresh_before:
+                log.warning(
+                    "no fresh command at %.2f s (last %s): braking with the bounded deceleration",
+                    state.stamp_s,
+                    f"{self.command.stamp_s:.2f} s" if self.command is not None else "none",
+                )
+            self.stats.stale_ticks += 1
+        self._fresh_before = applied.status != GuardStatus.STALE
+        if applied.E_m is not None and applied.O_m is not None:
+            self.core.set_command(applied.v_mps, applied.omega_radps, applied.E_m, applied.O_m)
+        elif applied.status != GuardStatus.IDLE or self.core.E_m is not None:
+            self.core.hold()
         out = self.core.step(state.wheel_speed_mps)
         self._publish(state, out)
         self._lock.notify()  # run() may be counting ticks
+
+    def _on_error(self, item: Received, exc: Exception) -> None:
+        """The core raised: answer a wheel state with neutral drives (the hydrostatic drive holds), so the
+        robot is never left with the last command; a later fresh command takes over again."""
+        self.stats.errors += 1
+        msg = item.msg
+        if isinstance(msg, WheelState):
+            self._pub_cmd.put(WheelCmd(stamp_s=msg.stamp_s, u=[0.0] * N_WHEELS))
 
     def _publish(self, state: WheelState, out: ActuatorOutput) -> None:
         u = [float(x) for x in out.u]

@@ -11,6 +11,7 @@ from services.cli import emit, markdown_table
 from shared.messages import FaultKind
 
 FAULT_CHOICES = [k.value for k in FaultKind if k != FaultKind.CLEAR]
+KILL_TARGETS = ("supervisor", "actuator", "planner", "localization", "mission", "router", "robot")
 
 
 def _common(p: argparse.ArgumentParser) -> None:
@@ -24,6 +25,12 @@ def _common(p: argparse.ArgumentParser) -> None:
         "--timing",
         action="store_true",
         help="add where the wall time goes: per-hop latencies (result 'timing')",
+    )
+    p.add_argument(
+        "--localization",
+        choices=["stereo", "standin"],
+        default="standin",
+        help="pose source: stereo (camera + visual odometry) or standin (ground truth + noise; default)",
     )
     p.add_argument("--json", action="store_true")
 
@@ -50,6 +57,26 @@ def register(commands: Any, groups: dict[str, Any]) -> None:
     _common(p)
     p.set_defaults(func=_field)
 
+    p = commands.add_parser(
+        "chaos",
+        help="the fail-safe campaign: kill each process, forged stamps, junk floods (README 'Fail safe')",
+    )
+    p.add_argument("--seed", type=int, default=0, help="draws the kill moments (default 0)")
+    p.add_argument("--speed", type=float, default=2.0, help="real-time speed-up (default 2)")
+    p.add_argument("--terrain", choices=["asphalt", "soft"], default="asphalt")
+    p.add_argument(
+        "--kill",
+        default=",".join(KILL_TARGETS),
+        help=f"comma-separated processes to kill in turn, or 'none' (default {','.join(KILL_TARGETS)})",
+    )
+    p.add_argument("--no-stamps", action="store_true", help="skip the forged-stamp scenario")
+    p.add_argument("--no-flood", action="store_true", help="skip the junk-flood scenario")
+    p.add_argument("--flood-rate", type=float, default=10_000.0, help="junk messages per second (1e4)")
+    p.add_argument("--flood-seconds", type=float, default=2.0, help="how long the flood lasts (default 2)")
+    p.add_argument("--out", type=Path, default=Path("runs/chaos"), help="logs and result.json")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=_chaos)
+
 
 def _spec(
     args: argparse.Namespace, goals: list[tuple[float, float]], fault: str | None, fault_goal: int | None
@@ -68,6 +95,7 @@ def _spec(
         max_robot_s=args.max_robot_s,
         out_dir=args.out,
         timing=args.timing,
+        localization=args.localization,
     )
 
 
@@ -136,4 +164,97 @@ def _field(args: argparse.Namespace) -> int:
     result["markdown"] = field_table(result, seq)
     _write(result)
     emit(result, args.json, result["markdown"] + "\n\n" + _table(result))
+    return 0
+
+
+def _num(value: Any, fmt: str = ".3f") -> str:
+    return "n/a" if value is None or value != value else format(value, fmt)
+
+
+def chaos_table(result: dict[str, Any]) -> str:
+    """The campaign as the README's tables."""
+    rows = []
+    for k in result["kills"]:
+        rows.append(
+            [
+                k["target"],
+                _num(k["v_kill_mps"]),
+                _num(k["distance_m"]),
+                _num(k["goal_m"]),
+                {True: "yes", False: "no", None: "n/a"}[k["within_goal"]],
+                _num(k["zero_drive_after_s"], ".2f"),
+                _num(k["rest_after_s"], ".2f"),
+                k["braked_reason"] or "-",
+                "yes" if k["resumed"] else "no",
+                "yes" if k["mission_kept"] else "no",
+                "; ".join(k["notes"]) or "",
+            ]
+        )
+    text = markdown_table(
+        [
+            "killed",
+            "v at kill (m/s)",
+            "travelled after (m)",
+            "goal (m)",
+            "within",
+            "to zero drive (s)",
+            "to rest (s)",
+            "supervisor after restart",
+            "resumed after ack",
+            "mission kept",
+            "notes",
+        ],
+        rows,
+    )
+    st = result.get("stamps")
+    if st:
+        text += (
+            f"\n\nforged stamps ({len(st['injected'])} messages, far future and 30 s back on every stream): "
+            f"commands {st['commands_before_per_s']:.1f}/s before, {st['commands_after_per_s']:.1f}/s after; "
+            f"brakes {st['brakes']}; robot still driving: {st['moving_after']}; dropped: {st['rejected']}"
+        )
+    fl = result.get("flood")
+    if fl:
+        text += (
+            f"\n\nflood: {fl['sent']} junk messages ({fl['oversize_sent']} of 1 MiB) in {fl['seconds']} s "
+            f"on every key; pose-to-command p50 {fl['pose_to_command_p50_ms']:.2f} ms, "
+            f"p99 {fl['pose_to_command_p99_ms']:.2f} ms (T_s = 50 ms); brakes {fl['brakes']}; "
+            f"RSS growth kB {fl['rss_growth_kb']}"
+        )
+    return text
+
+
+def _chaos(args: argparse.Namespace) -> int:
+    import sys
+
+    from services.experiments.chaos import ChaosError, ChaosSpec, run_campaign
+
+    kills = () if args.kill == "none" else tuple(k.strip() for k in args.kill.split(",") if k.strip())
+    unknown = sorted(set(kills) - set(KILL_TARGETS))
+    if unknown:
+        raise SystemExit(f"goalreach chaos: unknown processes {', '.join(unknown)}")
+    spec = ChaosSpec(
+        seed=args.seed,
+        speed=args.speed,
+        terrain=args.terrain,
+        kills=kills,
+        stamps=not args.no_stamps,
+        flood=not args.no_flood,
+        flood_rate_hz=args.flood_rate,
+        flood_seconds=args.flood_seconds,
+        out_dir=args.out,
+    )
+    try:
+
+        def progress(text: str) -> None:
+            sys.stderr.write(f"chaos: {text}\n")
+            sys.stderr.flush()
+
+        result = run_campaign(spec, progress=progress)
+    except ChaosError as exc:
+        raise SystemExit(f"goalreach chaos: {exc}") from exc
+    result["markdown"] = chaos_table(result)
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "result.json").write_text(json.dumps(result, indent=2, default=str))
+    emit(result, args.json, result["markdown"])
     return 0

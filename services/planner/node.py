@@ -54,6 +54,7 @@ log = logging.getLogger(__name__)
 
 SUPERVISOR_LAG_S = 0.05  # the supervisor state may be one T_s older than the pose it gates
 STAMP_EPS_S = 1e-6
+MAX_PENDING = 200  # queued poses (10 s of frames)
 
 
 @dataclass
@@ -76,9 +77,13 @@ class PlannerNode:
         self.alive = AliveSet()
         self.stats = PlannerNodeStats()
         self.supervisor: SupervisorState | None = None
-        self._gate = CallbackGate()
+        self._gate = CallbackGate(on_error=self._on_error)
         self._lock = self._gate.lock
-        self._pending: deque[Pose] = deque()
+        # Bounded: poses wait here only in lockstep, one lockstep timeout at most each; a flood drops the
+        # oldest (the supervisor then sees that frame's reference missing, which it handles).
+        self._pending: deque[Pose] = deque(maxlen=MAX_PENDING)
+        self.errors = 0
+        self._answering: Pose | None = None
         self._head_deadline: float | None = None  # when the oldest queued pose stops waiting
         self._pub_reference = bus.publisher(Topic.REFERENCE)
         self._pub_event = bus.publisher(Topic.GOAL_EVENT)
@@ -96,6 +101,14 @@ class PlannerNode:
     def _receive(self, item: Received) -> None:
         self._take(item)
         self._serve()
+
+    def _on_error(self, item: Received, exc: Exception) -> None:
+        """The core raised: answer the pose (if it was one) with an invalid, zero reference, so the
+        supervisor sees a planner that cannot plan rather than one that went silent."""
+        self.errors += 1
+        pose, self._answering = self._answering, None
+        if pose is not None:
+            self._pub_reference.put(Reference(stamp_s=pose.stamp_s, v_mps=0.0, omega_radps=0.0, valid=False))
 
     # -- inputs ------------------------------------------------------------------------------------
 
@@ -152,6 +165,7 @@ class PlannerNode:
     # -- outputs -----------------------------------------------------------------------------------
 
     def _answer(self, pose: Pose) -> None:
+        self._answering = pose  # answered by _on_error if the core raises
         self.stats.poses += 1
         hold = self.supervisor is not None and self.supervisor.mode == Mode.BRAKE
         valid = pose.valid and all(math.isfinite(v) for v in (pose.x_m, pose.y_m, pose.theta_rad))
@@ -200,6 +214,7 @@ class PlannerNode:
             )
             reference = Reference(stamp_s=pose.stamp_s, v_mps=0.0, omega_radps=0.0, valid=False)
         self._pub_reference.put(reference)
+        self._answering = None
         self.stats.references += 1
 
     # -- main loop ---------------------------------------------------------------------------------

@@ -18,6 +18,13 @@ Lockstep: it publishes the state of tick k and advances only when the wheel comm
 arrived, or after ``lockstep_timeout_s`` of wall time (a dead controller cannot freeze time; the watchdog
 then brakes, in robot time). While a service of ``wait_for`` is missing, lockstep time stands still.
 
+Fail safe: a wheel command is applied (and feeds the watchdog) only if it answers a wheel state this robot
+published in the last ``CMD_MAX_AGE_S`` of robot time (its stamp is on the tick grid, not in the future,
+not older): a stale, replayed or far-future command is dropped and counted, so the watchdog (0.2 s of robot
+time without an applied command) stops the drives whatever else is on the bus. Every start draws a new
+``epoch`` (a session id carried by wheel state, truth and clock), so consumers tell a restart (time starts
+over with a new epoch) from a bogus stamp.
+
 Threads: incoming messages are applied in the Zenoh callbacks, under one lock; in lockstep the callback of
 the answering wheel command advances the robot and publishes the next state itself, so a lockstep tick
 costs no thread wake-up in this process. The main thread (``run``) paces real time, and in lockstep only
@@ -27,6 +34,7 @@ enforces the timeout and the hold while a controller is missing.
 from __future__ import annotations
 
 import logging
+import secrets
 import threading
 import time
 from dataclasses import dataclass, field
@@ -50,6 +58,9 @@ from shared.settings import Settings
 
 log = logging.getLogger(__name__)
 STAMP_TOL_S = 1e-6
+# A wheel command answering a state older than this is not applied: half the watchdog period, so a
+# controller that falls this far behind is treated like one that stopped answering (decision, README).
+CMD_MAX_AGE_S = 0.1
 
 
 @dataclass
@@ -57,6 +68,8 @@ class RobotNodeStats:
     ticks: int = 0
     lockstep_timeouts: int = 0
     commands: int = 0
+    commands_rejected: int = 0  # stale, future or off-grid wheel commands, not applied
+    errors: int = 0
     wall_s: float = 0.0
     waits_s: list[float] = field(default_factory=list)
 
@@ -75,7 +88,9 @@ class RobotNode:
         self.alive = AliveSet()
         self.faults = FaultSchedule(WHEEL_FAULTS)
         self.stats = RobotNodeStats()
-        self._gate = CallbackGate()
+        # A session id, new at every start (not a decision input: no seed). 0 means "unknown": avoid it.
+        self.epoch = secrets.randbelow(2**62) + 1
+        self._gate = CallbackGate(on_error=self._on_error)
         self._lock = self._gate.lock
         # Lockstep state, guarded by the lock: whether the callbacks may advance time now, the tick budget,
         # and when the state being answered was published.
@@ -112,6 +127,16 @@ class RobotNode:
         """Apply one message; True when it is the wheel command answering the current tick."""
         msg = item.msg
         if isinstance(msg, WheelCmd):
+            if not self._answers_recent_state(msg.stamp_s):
+                self.stats.commands_rejected += 1
+                if self.stats.commands_rejected == 1 or self.stats.commands_rejected % 1000 == 0:
+                    log.warning(
+                        "wheel command stamped %.3f s at robot time %.3f s not applied (%d so far)",
+                        msg.stamp_s,
+                        self.robot.time_s,
+                        self.stats.commands_rejected,
+                    )
+                return False
             self.robot.command(msg.u)
             self.stats.commands += 1
             return abs(msg.stamp_s - self.robot.time_s) < STAMP_TOL_S
@@ -121,6 +146,19 @@ class RobotNode:
         elif isinstance(msg, GoalEvent) and msg.status == GoalStatus.REACHED and not msg.is_safe_site:
             self.faults.goal_reached(msg.goal_index, msg.mission_id)
         return False
+
+    def _answers_recent_state(self, stamp_s: float) -> bool:
+        """Whether ``stamp_s`` is the stamp of a wheel state published within ``CMD_MAX_AGE_S``."""
+        now = self.robot.time_s
+        if not now - CMD_MAX_AGE_S - STAMP_TOL_S <= stamp_s <= now + STAMP_TOL_S:
+            return False
+        dt = self.robot.params.control_dt_s
+        return abs(stamp_s / dt - round(stamp_s / dt)) < 1e-6 / dt
+
+    def _on_error(self, item: Received, exc: Exception) -> None:
+        # Nothing to publish: a command that could not be applied is simply not applied, and the
+        # watchdog stops the drives if none can be.
+        self.stats.errors += 1
 
     def _fault_event(self, fault: Fault, action: str) -> None:
         self._pub_fault_event.put(
@@ -169,6 +207,7 @@ class RobotNode:
                     theta_rad=t.theta_rad,
                     v_mps=t.v_mps,
                     omega_radps=t.omega_radps,
+                    epoch=self.epoch,
                 )
             )
         self._pub_state.put(
@@ -179,11 +218,14 @@ class RobotNode:
                 drive_pressure_pa=list(obs.drive_pressure_pa),
                 watchdog_tripped=obs.watchdog_tripped,
                 lockstep=self.lockstep,
+                epoch=self.epoch,
             )
         )
         if self.robot.is_frame_tick:
             frame = obs.tick // self.robot.params.ticks_per_frame
-            self._pub_clock.put(Clock(stamp_s=obs.stamp_s, seq=frame, lockstep=self.lockstep))
+            self._pub_clock.put(
+                Clock(stamp_s=obs.stamp_s, seq=frame, lockstep=self.lockstep, epoch=self.epoch)
+            )
 
     # -- main loop ---------------------------------------------------------------------------------
 

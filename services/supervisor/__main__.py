@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import json
+import logging
 import os
 import sys
 
 from services.supervisor.core import Supervisor, SupervisorConfigError, check_guard_band
-from services.supervisor.node import SupervisorNode
+from services.supervisor.node import SupervisorNode, state_file
 from shared.bus import Bus
 from shared.params import ParamsError, load_params
 from shared.runtime import serve
@@ -25,8 +27,33 @@ def main(argv: list[str] | None = None) -> int:
         sys.stderr.write(f"goalreach service supervisor: {exc}\n")
         return 2
 
+    path = state_file(settings.state_dir, settings.robot_id) if settings.state_dir is not None else None
+    core = Supervisor(params.supervisor)
+    if path is not None and path.exists():
+        try:
+            core = Supervisor.restore(params.supervisor, json.loads(path.read_text()))
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            # Fail closed: a safety state that cannot be read must not be replaced by "nothing happened".
+            sys.stderr.write(
+                f"goalreach service supervisor: cannot restore {path}: {exc}; inspect it, or remove it to "
+                "start without the saved latch\n"
+            )
+            return 2
+
     def build(bus: Bus) -> SupervisorNode:
-        return SupervisorNode(bus, settings, Supervisor(params.supervisor))
+        if path is None:
+            logging.getLogger("supervisor").warning(
+                "GOALREACH_STATE_DIR is not set: a restart of this supervisor forgets its latch"
+            )
+        elif core.mission is not None:
+            logging.getLogger("supervisor").warning(
+                "restored from %s: mission %s, mode %s, latched %s",
+                path,
+                core.mission.mission_id,
+                core.mode.value,
+                core.latched,
+            )
+        return SupervisorNode(bus, settings, core, state_path=path)
 
     return serve("supervisor", settings, build)
 

@@ -21,7 +21,12 @@ Transitions (each with a reason code; guards are checked in this order while a m
 | RUN, WARNING, SAFE_RETURN | BRAKE | pose jump > dp_max between frames | pose_jump |
 | RUN, WARNING, SAFE_RETURN | BRAKE | heading jump > dtheta_max | heading_jump |
 | RUN, WARNING, SAFE_RETURN | BRAKE | the pose repeats exactly while moving (frozen) | pose_frozen |
-| RUN, WARNING, SAFE_RETURN | BRAKE | no valid pose for > T_lost | pose_lost |
+| RUN, WARNING, SAFE_RETURN | BRAKE | no valid pose (valid and tracking OK) for > T_lost | pose_lost |
+| RUN, WARNING, SAFE_RETURN | BRAKE | tracking LOST | tracking_lost |
+| RUN, WARNING, SAFE_RETURN | BRAKE, hold | the localization's reset counter changed | localization_reset |
+| any | BRAKE, hold | the robot restarted (new epoch, time starts over) | robot_restart |
+| any | BRAKE, hold | the supervisor restarted while a mission was running | supervisor_restart |
+| any | BRAKE | the supervisor's own evaluation raised | internal_error |
 | RUN, WARNING, SAFE_RETURN | BRAKE | planner, actuator or localization gone (liveliness) | process_lost |
 | RUN, WARNING, SAFE_RETURN | BRAKE | no reference for > T_lost (stale stream) | reference_stale |
 | RUN, WARNING, SAFE_RETURN | BRAKE | E >= O - eps_s | safety_boundary |
@@ -32,6 +37,11 @@ Transitions (each with a reason code; guards are checked in this order while a m
 | SAFE_RETURN | SAFE_RETURN | safe site within d_s (robot at rest) | safe_site_reached |
 | BRAKE, SAFE_RETURN | RUN | operator acknowledge (robot at rest) | acknowledged |
 | RUN, WARNING | BRAKE, then RUN | operator cancel | cancelled |
+
+A localization reset, a robot restart and a supervisor restart always hold (whatever the failure policy):
+the safe site is a position in the old frame, and returning to it in a new one would drive to the wrong
+place. The latch and the mission survive a supervisor restart through :meth:`Supervisor.snapshot` /
+:meth:`Supervisor.restore` (the node persists the snapshot; README "Fail safe").
 
 After the last goal the mission stays loaded: a localization fault then still brakes and sends the robot
 to the safe site (the paper injects its fault on arrival at the last goal); an acknowledge there ends it.
@@ -46,13 +56,23 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 from shared.geometry import safety_circle, wrap_pi
-from shared.messages import FailurePolicy, GoalSpec, MissionGoal, Mode, Point
+from shared.messages import WORLD_LIMIT_M, FailurePolicy, GoalSpec, MissionGoal, Mode, Point
 from shared.params import SupervisorParams
 
 REQUIRED_SERVICES = ("planner", "actuator", "localization")
-LOCALIZATION_FAULTS = frozenset({"pose_jump", "heading_jump", "pose_frozen", "pose_lost"})
+LOCALIZATION_FAULTS = frozenset(
+    {"pose_jump", "heading_jump", "pose_frozen", "pose_lost", "tracking_lost", "localization_reset"}
+)
+# Faults after which the old frame cannot be trusted: brake and hold, never a return to the safe site.
+HOLD_FAULTS = frozenset({"localization_reset", "robot_restart", "supervisor_restart"})
+SNAPSHOT_VERSION = 1
+
+
+def _clamp_world(value: float) -> float:
+    return min(WORLD_LIMIT_M, max(-WORLD_LIMIT_M, value)) if math.isfinite(value) else 0.0
 
 
 class SupervisorConfigError(ValueError):
@@ -77,6 +97,13 @@ class PoseSample:
     y_m: float
     theta_rad: float
     valid: bool = True
+    tracking: str = "OK"  # shared.messages.TrackingState value
+    resets: int = 0  # the localization's map-reset counter
+
+    @property
+    def usable(self) -> bool:
+        """A pose the supervisor may steer by: valid and tracked."""
+        return self.valid and self.tracking == "OK"
 
 
 @dataclass(frozen=True)
@@ -171,6 +198,8 @@ class Supervisor:
     at_safe_site: bool = False
     completed: bool = False
     clean_since_s: float | None = None
+    force_hold: bool = False  # the fault of the current brake forbids a return (HOLD_FAULTS)
+    last_resets: int | None = None
     E_m: float = 0.0
     O_m: float = 1.0
     _pending: list[TransitionRecord] = field(default_factory=list)
@@ -211,6 +240,7 @@ class Supervisor:
                 raise MissionRejected("nothing to acknowledge: acknowledge a latched, stopped robot")
             self.latched = False
             self.at_safe_site = False
+            self.force_hold = False
             self._transition(now_s, Mode.RUN, "acknowledged", f"resuming after goal {self.aborted_index}")
             self._start_goal(len(self.mission.goals) if self.completed else self.aborted_index + 1, now_s)
         elif op == "cancel":
@@ -218,6 +248,7 @@ class Supervisor:
                 return
             if self.latched and (self.at_safe_site or self.brake_cmd == (0.0, 0.0)):
                 self.latched = False
+                self.force_hold = False
                 self._set_target(GoalTarget(active=False))
                 self._transition(now_s, Mode.RUN, "cancelled", "mission cancelled while latched")
                 self.mission = None
@@ -226,6 +257,90 @@ class Supervisor:
             self._brake(now_s, "cancelled", "operator cancel", latch=False)
         else:
             raise MissionRejected(f"unknown mission control {op!r}")
+
+    def robot_restarted(self, now_s: float) -> None:
+        """The robot's time started over (a new epoch): forget every stamp, and if a mission is loaded,
+        brake and hold (its frame is new; its watchdog has stopped it, so the brake starts at rest)."""
+        self.last_pose = None
+        self.last_valid_s = None
+        self.last_ref_s = None
+        self.clean_since_s = None
+        self.last_resets = None
+        self.segment = None
+        self.last_cmd = (0.0, 0.0)
+        if self.mission is not None and not self.completed and not self.cancelling:
+            if self.mode != Mode.BRAKE or not self.latched:
+                self._brake(now_s, "robot_restart", "robot time started over with a new epoch")
+            self.force_hold = True
+        self.brake_cmd = (0.0, 0.0)
+
+    def internal_fault(self, now_s: float, detail: str) -> None:
+        """The node caught an exception of this core: brake (latched while a mission is loaded)."""
+        if self.mode == Mode.BRAKE and self.reason == "internal_error":
+            return
+        self._brake(now_s, "internal_error", detail[:200], latch=self.mission is not None)
+
+    def snapshot(self) -> dict[str, Any]:
+        """What must survive a restart of the supervisor process (JSON-serializable)."""
+        return {
+            "version": SNAPSHOT_VERSION,
+            "mission": self.mission.model_dump(mode="json") if self.mission is not None else None,
+            "mode": self.mode.value,
+            "reason": self.reason,
+            "latched": self.latched,
+            "goal_index": self.goal_index,
+            "goals_done": self.goals_done,
+            "aborted_index": self.aborted_index,
+            "completed": self.completed,
+            "at_safe_site": self.at_safe_site,
+            "force_hold": self.force_hold,
+            "cancelling": self.cancelling,
+        }
+
+    @classmethod
+    def restore(cls, params: SupervisorParams, snap: dict[str, Any], now_s: float = 0.0) -> Supervisor:
+        """A supervisor resumed from :meth:`snapshot`.
+
+        A latch stays latched (in Brake at rest, or at the safe site); a mission that was running unlatched
+        is braked and held with reason ``supervisor_restart`` (the segment and the speed it had are gone;
+        the actuator ramps the robot down from what it applied); a completed or absent mission starts idle.
+        """
+        if snap.get("version") != SNAPSHOT_VERSION:
+            raise ValueError(f"snapshot version {snap.get('version')!r}, expected {SNAPSHOT_VERSION}")
+        sup = cls(params)
+        mission = snap.get("mission")
+        if mission is None:
+            return sup
+        sup.mission = MissionGoal.model_validate(mission)
+        sup.goals_done = int(snap["goals_done"])
+        sup.aborted_index = int(snap["aborted_index"])
+        sup.completed = bool(snap["completed"])
+        sup.goal_index = int(snap["goal_index"])
+        sup.force_hold = bool(snap["force_hold"])
+        mid = sup.mission.mission_id
+        if snap["latched"]:
+            sup.latched = True
+            sup.mode = Mode(snap["mode"])
+            sup.reason = str(snap["reason"])
+            sup.at_safe_site = bool(snap["at_safe_site"])
+            if sup.mode == Mode.SAFE_RETURN and not sup.at_safe_site:
+                # The return was under way: stop, and hold (its segment is gone).
+                sup.mode = Mode.RUN
+                sup._brake(now_s, "supervisor_restart", "restarted during the safe return")
+            elif sup.mode != Mode.SAFE_RETURN:
+                sup.mode = Mode.BRAKE
+                if sup.reason == "braked_to_rest":
+                    sup.reason = "holding"
+            sup.target = GoalTarget(active=False, mission_id=mid, is_safe_site=sup.at_safe_site)
+            sup._transition(now_s, sup.mode, "restored", f"latched state of mission {mid} restored")
+        elif sup.completed or snap.get("cancelling"):
+            sup.completed = True
+            sup.target = GoalTarget(active=False, mission_id=mid)
+            sup._transition(now_s, sup.mode, "restored", f"completed mission {mid} restored")
+        else:
+            sup._brake(now_s, "supervisor_restart", f"restarted while mission {mid} was running")
+        sup.brake_cmd = (0.0, 0.0)
+        return sup
 
     # -- evaluation --------------------------------------------------------------------------------
 
@@ -245,6 +360,9 @@ class Supervisor:
             fault = ("reference_stale", f"no planner reference for {now_s - self.last_ref_s:.2f} s")
         if fault is None and missing:
             fault = ("process_lost", "gone: " + ", ".join(sorted(missing)))
+        if fault is not None and fault[0] in HOLD_FAULTS and self.mission is not None:
+            # Whatever the mode (a reset while braking too): the old frame's safe site is unreachable.
+            self.force_hold = True
         self._update_geometry()
         rho = self.E_m / self.O_m
         active = self.mission is not None and self.target.active
@@ -320,7 +438,17 @@ class Supervisor:
     def _check_localization(self, now_s: float, pose: PoseSample | None) -> tuple[str, str] | None:
         p = self.params
         fault: tuple[str, str] | None = None
-        if pose is not None and pose.valid:
+        if pose is not None:
+            if self.last_resets is not None and pose.resets != self.last_resets:
+                # A new map frame: the last pose, the segment and the safe site are in the old one.
+                self.last_resets = pose.resets
+                self.last_pose = None
+                self.last_valid_s = now_s
+                return ("localization_reset", f"localization reset counter {pose.resets}: new frame")
+            self.last_resets = pose.resets
+            if pose.tracking == "LOST":
+                fault = ("tracking_lost", "the localization reports tracking LOST")
+        if pose is not None and pose.usable:
             last = self.last_pose
             if last is not None:
                 jump = math.hypot(pose.x_m - last.x_m, pose.y_m - last.y_m)
@@ -391,6 +519,7 @@ class Supervisor:
             if self.mission is not None and 0 <= goal_index < len(self.mission.goals) and latch:
                 self._record(now_s, goal_index, self.mission.goals[goal_index], "aborted")
         self.latched = self.latched or latch
+        self.force_hold = self.force_hold or reason in HOLD_FAULTS
         self.brake_cmd = self.last_cmd
         self._set_target(GoalTarget(active=False, mission_id=self.mission.mission_id if self.mission else ""))
         self._transition(now_s, Mode.BRAKE, reason, detail, goal_index=goal_index)
@@ -413,7 +542,7 @@ class Supervisor:
             self._set_target(GoalTarget(active=False))
             self.segment = None
             return
-        if self._policy() == FailurePolicy.HOLD or self.mission is None:
+        if self._policy() == FailurePolicy.HOLD or self.mission is None or self.force_hold:
             self._transition(now_s, Mode.BRAKE, "holding", "braked to rest; waiting for acknowledge")
             return
         site = self.mission.safe_site
@@ -484,7 +613,9 @@ class Supervisor:
     ) -> None:
         assert self.mission is not None
         where = pose or self.last_pose
-        final = Point(x=where.x_m, y=where.y_m) if where is not None else None
+        # Clamped: a record must never fail to build (poses on the bus are bounded already; a core fed
+        # directly is not).
+        final = Point(x=_clamp_world(where.x_m), y=_clamp_world(where.y_m)) if where is not None else None
         error = math.hypot(final.x - goal.x, final.y - goal.y) if final is not None else None
         self._records.append(
             GoalRecord(now_s, self.mission.mission_id, index, Point(x=goal.x, y=goal.y), final, error, status)

@@ -20,6 +20,15 @@ Evaluation is triggered when the pose and the reference of the same frame have b
 run evaluates the same data every time. If the frame's data never comes, the robot's clock (``clock``)
 triggers an evaluation without it once the streams are stale (> T_lost) or a required process has gone.
 
+Fail safe (README "Fail safe"): every stamp is checked against the robot clock (the ``clock`` topic, or
+the poses while no clock has come) by :class:`shared.stamps.StampGuard`: a clock that goes backwards or
+jumps implausibly far ahead is dropped and counted, a pose or reference more than ``AHEAD_PERIODS`` T_s ahead
+of the clock too; a clock with a new epoch (a robot restart) clears the frame tables and the core brakes
+and holds. An exception of the core is caught: the core is told (``internal_error``) and a Brake command
+ramping down from the last one published goes out, so a failing evaluation never silently drops the
+command. With ``state_dir`` set, the core's snapshot (mission, latch, progress) is written atomically
+after every change, and a restarted supervisor resumes from it.
+
 Threads: messages are handled in the Zenoh callbacks under one lock, so the command of a frame is published
 from the callback of the message that completes it (no thread hand-off on the lockstep critical path); the
 worker thread (``run``) only re-publishes the state while nothing happens.
@@ -27,10 +36,14 @@ worker thread (``run``) only re-publishes the state while nothing happens.
 
 from __future__ import annotations
 
+import json
 import logging
+import math
+import os
 import threading
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 from services.supervisor.core import (
     REQUIRED_SERVICES,
@@ -51,6 +64,7 @@ from shared.messages import (
     GoalStatus,
     MissionControl,
     MissionGoal,
+    Mode,
     Point,
     Pose,
     Reference,
@@ -58,9 +72,34 @@ from shared.messages import (
     Transition,
 )
 from shared.settings import Settings
+from shared.stamps import StampGuard, StampVerdict, max_rate_for
 
 log = logging.getLogger(__name__)
 REPUBLISH_S = 0.5
+# A pose or reference may be this many supervisor periods ahead of the robot clock (plus the clock's
+# rate window, see _plausible): in lockstep a frame's pose can overtake that frame's clock tick.
+AHEAD_PERIODS = 2
+
+
+def state_file(state_dir: Path, robot_id: str) -> Path:
+    """Where the supervisor of ``robot_id`` persists its snapshot."""
+    return state_dir / robot_id / "supervisor.json"
+
+
+def write_atomic(path: Path, data: bytes) -> None:
+    """Replace ``path`` by ``data`` so that a crash leaves the old or the new file, never a torn one."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    with tmp.open("wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    fd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
 
 
 def _key(stamp_s: float) -> int:
@@ -68,11 +107,22 @@ def _key(stamp_s: float) -> int:
 
 
 class SupervisorNode:
-    def __init__(self, bus: Bus, settings: Settings, core: Supervisor) -> None:
+    def __init__(
+        self, bus: Bus, settings: Settings, core: Supervisor, state_path: Path | None = None
+    ) -> None:
         self.bus = bus
         self.core = core
         self.frame_s = core.params.T_s
-        self._gate = CallbackGate()
+        self.state_path = state_path
+        rate = max_rate_for(settings.clock.mode, settings.clock.speed)
+        self.clock = StampGuard(rate)  # the robot's clock topic
+        self.pose_clock = StampGuard(rate)  # the poses, the clock while no clock topic has been heard
+        self.have_clock = False
+        self.rejected: dict[str, int] = {}
+        self.errors = 0
+        self.robot_restarts = 0
+        self._last_command: tuple[float, float, float, float] = (0.0, 0.0, 0.0, core.params.zeta_m)
+        self._gate = CallbackGate(on_error=self._on_error)
         self._lock = self._gate.lock
         self.alive = AliveSet()
         self.poses: dict[int, PoseSample] = {}
@@ -98,19 +148,70 @@ class SupervisorNode:
 
     # -- inputs ------------------------------------------------------------------------------------
 
+    def _reject(self, what: str, stamp_s: float, why: str) -> None:
+        key = f"{what}:{why}"
+        self.rejected[key] = self.rejected.get(key, 0) + 1
+        if self.rejected[key] == 1 or self.rejected[key] % 100 == 0:
+            log.warning(
+                "%s stamped %.3f s dropped (%s; robot clock %.3f s; %d so far)",
+                what,
+                stamp_s,
+                why,
+                self.robot_s,
+                self.rejected[key],
+            )
+
+    def _plausible(self, what: str, stamp_s: float) -> bool:
+        """Whether a pose or reference stamp fits the robot clock (see the module docstring)."""
+        if self.have_clock:
+            # The clock comes over another link than the poses and can lag them by a few frames under
+            # load, so the window ahead grows with the wall time since the clock last advanced, at the
+            # clock's own plausible rate: a far-future stamp is refused, a clock that lags is not.
+            limit = self.clock.ahead_limit(time.monotonic()) - self.clock.slack_s
+            if stamp_s > limit + AHEAD_PERIODS * self.frame_s + 1e-9:
+                self._reject(what, stamp_s, "ahead of the robot clock")
+                return False
+            return True
+        if what != "pose":
+            # Without a clock, the poses set the time; a reference may not run ahead of them either.
+            if stamp_s > self.robot_s + AHEAD_PERIODS * self.frame_s + 1e-9:
+                self._reject(what, stamp_s, "ahead of the poses")
+                return False
+            return True
+        verdict = self.pose_clock.check(stamp_s, 0, time.monotonic())
+        if verdict == StampVerdict.FUTURE:
+            self._reject(what, stamp_s, "implausibly far ahead")
+            return False
+        if verdict == StampVerdict.OK and self.pose_clock.now_s is not None:
+            self.robot_s = self.pose_clock.now_s
+        return True
+
     def handle(self, item: Received) -> None:
         msg = item.msg
         if isinstance(msg, Pose):
-            self.robot_s = max(self.robot_s, msg.stamp_s)
-            self.poses[_key(msg.stamp_s)] = PoseSample(msg.x_m, msg.y_m, msg.theta_rad, msg.valid)
+            if not self._plausible("pose", msg.stamp_s):
+                return
+            self.poses[_key(msg.stamp_s)] = PoseSample(
+                msg.x_m, msg.y_m, msg.theta_rad, msg.valid, msg.tracking.value, msg.resets
+            )
             self._try_pair(msg.stamp_s)
         elif isinstance(msg, Reference):
+            if not self._plausible("reference", msg.stamp_s):
+                return
             self.refs[_key(msg.stamp_s)] = RefSample(
                 msg.v_mps, msg.omega_radps, msg.valid, msg.goal_reached, msg.mission_id, msg.goal_index
             )
             self._try_pair(msg.stamp_s)
         elif isinstance(msg, Clock):
-            self.robot_s = max(self.robot_s, msg.stamp_s)
+            verdict = self.clock.check(msg.stamp_s, msg.epoch, time.monotonic())
+            if verdict in (StampVerdict.BACKWARDS, StampVerdict.FUTURE):
+                self._reject("clock", msg.stamp_s, verdict.value)
+                return
+            self.have_clock = True
+            if verdict == StampVerdict.RESET:
+                self._robot_restart(msg.stamp_s, msg.epoch)
+            assert self.clock.now_s is not None
+            self.robot_s = self.clock.now_s
             self._clock(msg.stamp_s)
         elif isinstance(msg, MissionGoal):
             self._operator(lambda: self.core.load_mission(msg, self.robot_s), msg.mission_id, "mission_goal")
@@ -118,6 +219,42 @@ class SupervisorNode:
             self._operator(
                 lambda: self.core.control(msg.op, msg.mission_id, self.robot_s), msg.mission_id, msg.op
             )
+
+    def _robot_restart(self, stamp_s: float, epoch: int) -> None:
+        """Robot time started over: nothing stamped in the old session may pair or count any more."""
+        self.robot_restarts += 1
+        log.warning("robot restarted (epoch %d, time %.2f s): frames cleared, brake and hold", epoch, stamp_s)
+        self.poses.clear()
+        self.refs.clear()
+        self.last_eval_s = -1.0
+        self.robot_s = stamp_s
+        self.core.robot_restarted(stamp_s)
+        self._publish(self.core.flush(), stamp_s, command=False)
+
+    def _on_error(self, item: Received, exc: Exception) -> None:
+        """The core raised: tell it (it brakes, latched), and publish a Brake command whatever happens."""
+        self.errors += 1
+        stamp = max(self.robot_s, 0.0)
+        try:
+            self.core.internal_fault(stamp, f"{type(exc).__name__}: {exc}")
+            self._publish(self.core.flush(), stamp, command=False)
+        finally:
+            self._fallback_brake(stamp)
+
+    def _fallback_brake(self, stamp_s: float) -> None:
+        """The paper's braking profile from the last command published, computed here, not by the core."""
+        p = self.core.params
+        v, w, E, O = self._last_command
+        v = math.copysign(max(0.0, abs(v) - p.a_v_b_mps2 * p.T_s), v) if v else 0.0
+        w = math.copysign(max(0.0, abs(w) - p.a_omega_b_radps2 * p.T_s), w) if w else 0.0
+        self._last_command = (v, w, E, O)
+        self._pub_cmd.put(Command(stamp_s=stamp_s, v_mps=v, omega_radps=w, E_m=E, O_m=O, mode=Mode.BRAKE))
+
+    def persist(self) -> None:
+        """Write the core's snapshot (atomically) where a restarted supervisor finds it."""
+        if self.state_path is None:
+            return
+        write_atomic(self.state_path, json.dumps(self.core.snapshot()).encode())
 
     def _operator(self, action: Callable[[], None], mission_id: str, what: str) -> None:
         try:
@@ -204,6 +341,9 @@ class SupervisorNode:
                 )
         if d.target_changed:
             self._pub_goal.put(self._active_goal(stamp_s, core.target))
+        if d.transitions or d.goals or d.target_changed:
+            # Before anything goes out: what was decided survives a crash right after it.
+            self.persist()
         if command:
             self._pub_cmd.put(
                 Command(
@@ -215,6 +355,7 @@ class SupervisorNode:
                     mode=d.mode,
                 )
             )
+            self._last_command = (d.v_mps, d.omega_radps, d.E_m, d.O_m)
         self._pub_state.put(self._state(stamp_s))
         self._last_publish = time.monotonic()
 
@@ -244,6 +385,8 @@ class SupervisorNode:
             goal_index=c.goal_index,
             goals_done=c.goals_done,
             active_goal=self._active_goal(stamp_s, c.target),
+            circle_x_m=c.segment.center[0] if c.segment is not None else 0.0,
+            circle_y_m=c.segment.center[1] if c.segment is not None else 0.0,
         )
 
     def run(self, stop: threading.Event) -> None:

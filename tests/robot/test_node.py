@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import time
 
 import pytest
@@ -130,11 +131,14 @@ def run_lockstep_once(router_endpoint: str, services, make_bus, seed: int, robot
     settle = time.monotonic() + 2.0
     while len(raw) < 301 and time.monotonic() < settle:
         time.sleep(0.01)
-    return raw[:301]
+    # The epoch is the robot session's id (random per start, README "Fail safe"): the one field that must
+    # differ between two runs. Everything else is compared byte for byte.
+    return [re.sub(rb',"epoch":\d+', b"", payload) for payload in raw[:301]]
 
 
 def test_lockstep_is_deterministic_across_processes(router, services, make_bus) -> None:
-    """Two robot processes with the same seed, each driven over the router: byte-identical wheel states."""
+    """Two robot processes with the same seed, each driven over the router: byte-identical wheel states
+    (but for the session epoch, which must differ)."""
     first = run_lockstep_once(router, services, make_bus, seed=11, robot_id="ra")
     second = run_lockstep_once(router, services, make_bus, seed=11, robot_id="rb")
     other = run_lockstep_once(router, services, make_bus, seed=12, robot_id="rc")
@@ -179,3 +183,32 @@ def test_malformed_commands_are_dropped_and_wheel_faults_apply(router, services,
         assert isinstance(item.msg, FaultEvent)
         actions.append((item.msg.fault_id, item.msg.action))
     assert ("stuck-1", "armed") in actions and ("stuck-1", "applied") in actions
+
+
+def test_commands_that_answer_no_recent_state_are_not_applied(router, services, make_bus) -> None:
+    """Far-future, stale and off-grid wheel commands neither move the wheels nor feed the watchdog."""
+    services("robot", settings_for(router, clock={"mode": "realtime", "speed": 2.0}))
+    bus = make_bus(router, "actuator")
+    states = Inbox()
+    bus.subscribe_into(states, Topic.WHEEL_STATE)
+    wait_alive(bus, {"robot"})
+    start = states_first_stamp(states)
+    pub = bus.publisher(Topic.WHEEL_CMD)
+    tripped = False
+    got: list[WheelState] = []
+    deadline = time.monotonic() + 15
+    while time.monotonic() < deadline:
+        item = states.get(0.5)
+        if item is None:
+            continue
+        got.append(item.msg)
+        t = item.msg.stamp_s
+        # Every state is "answered" only by bogus stamps, with full drive.
+        for bogus in (1.0e6, max(0.0, t - 5.0), t + 0.005, t + 0.5):
+            pub.put(WheelCmd(stamp_s=bogus, u=[1.0] * 4))
+        tripped = tripped or item.msg.watchdog_tripped
+        if t >= start + 2.0:
+            break
+    assert tripped, "the watchdog must trip: no applied command"
+    assert max(abs(v) for v in got[-1].wheel_speed_mps) < 0.02, f"wheels moved: {got[-1].wheel_speed_mps}"
+    assert got[-1].epoch != 0, "the robot announces its session"

@@ -305,3 +305,98 @@ def test_cancel_transition_carries_the_mission_id() -> None:
             assert [t.mission_id for t in d.transitions if t.reason == "cancelled"] == ["m1"]
             return
     raise AssertionError("no cancelled transition")
+
+
+# --- fail safe (issue 15) ----------------------------------------------------------------------------
+
+
+def drive(sim: Sim, seconds: float = 1.0) -> None:
+    for _ in range(round(seconds / T)):
+        sim.step(sim.ref(0.2))
+
+
+def test_localization_reset_brakes_and_holds_even_with_a_safe_return_policy() -> None:
+    sup = Supervisor(P)
+    sup.load_mission(mission((10.0, 0.0)), 0.0)
+    sim = Sim(sup)
+    drive(sim)
+    sim.step(sim.ref(0.2), PoseSample(sim.x, sim.y, sim.th, resets=1))
+    assert sup.mode == Mode.BRAKE and sup.reason == "localization_reset" and sup.latched
+    for _ in range(200):
+        sim.step(sim.ref(0.2), PoseSample(sim.x, sim.y, sim.th, resets=1))
+    assert sup.mode == Mode.BRAKE and sup.reason == "holding", "no return to a site of the old frame"
+    assert sim.cmds[-1] == (0.0, 0.0)
+
+
+def test_tracking_lost_brakes_at_once_and_recently_lost_counts_as_no_pose() -> None:
+    sup = Supervisor(P)
+    sup.load_mission(mission((10.0, 0.0)), 0.0)
+    sim = Sim(sup)
+    drive(sim)
+    sim.step(sim.ref(0.2), PoseSample(sim.x, sim.y, sim.th, tracking="LOST"))
+    assert sup.mode == Mode.BRAKE and sup.reason == "tracking_lost"
+
+    sup2 = Supervisor(P)
+    sup2.load_mission(mission((10.0, 0.0)), 0.0)
+    sim2 = Sim(sup2)
+    drive(sim2)
+    t_start = sim2.t
+    while sup2.mode == Mode.RUN and sim2.t < t_start + 2.0:
+        sim2.step(sim2.ref(0.2), PoseSample(sim2.x, sim2.y, sim2.th, tracking="RECENTLY_LOST"))
+    assert sup2.reason == "pose_lost"
+    assert sim2.t - t_start <= P.T_lost_s + 2 * T + 1e-9, "within T_lost + T_s of the last tracked pose"
+
+
+def test_robot_restart_brakes_from_rest_and_holds() -> None:
+    sup = Supervisor(P)
+    sup.load_mission(mission((10.0, 0.0)), 0.0)
+    sim = Sim(sup)
+    drive(sim)
+    sup.robot_restarted(0.0)
+    assert sup.mode == Mode.BRAKE and sup.reason == "robot_restart" and sup.latched and sup.force_hold
+    sim.t, sim.x = 0.0, 0.0
+    d = sim.step(sim.ref(0.2))
+    assert (d.v_mps, d.omega_radps) == (0.0, 0.0), "nothing of the old session's speed reaches the new robot"
+
+
+def test_internal_fault_brakes_latched() -> None:
+    sup = Supervisor(P)
+    sup.load_mission(mission((10.0, 0.0)), 0.0)
+    sim = Sim(sup)
+    drive(sim)
+    sup.internal_fault(sim.t, "ZeroDivisionError: boom")
+    assert sup.mode == Mode.BRAKE and sup.reason == "internal_error" and sup.latched
+
+
+@pytest.mark.parametrize("fault_at_end", [False, True])
+def test_snapshot_restore_keeps_the_latch(fault_at_end: bool) -> None:
+    sup = Supervisor(P)
+    sup.load_mission(mission((10.0, 0.0), (10.0, 10.0)), 0.0)
+    sim = Sim(sup)
+    drive(sim)
+    sim.step(sim.ref(0.2), PoseSample(sim.x + 0.5, sim.y, sim.th))  # pose jump
+    if fault_at_end:
+        for _ in range(100):
+            sim.step(sim.ref(0.0))
+    assert sup.latched
+    back = Supervisor.restore(P, sup.snapshot(), sim.t)
+    assert back.latched and back.mission == sup.mission and back.mode == Mode.BRAKE
+    assert back.aborted_index == sup.aborted_index
+    with pytest.raises(MissionRejected):
+        back.load_mission(mission((1.0, 1.0)), sim.t)
+
+
+def test_restore_of_a_running_mission_brakes_and_holds() -> None:
+    sup = Supervisor(P)
+    sup.load_mission(mission((10.0, 0.0)), 0.0)
+    sim = Sim(sup)
+    drive(sim)
+    back = Supervisor.restore(P, sup.snapshot(), 3.0)
+    assert back.mode == Mode.BRAKE and back.reason == "supervisor_restart"
+    assert back.latched and back.force_hold
+
+
+def test_restore_of_an_idle_supervisor_is_idle_and_a_bad_snapshot_is_refused() -> None:
+    assert Supervisor.restore(P, Supervisor(P).snapshot()).mission is None
+    with pytest.raises(ValueError):
+        Supervisor.restore(P, {"version": 99})
