@@ -1,5 +1,8 @@
 # One container per goalreach process, all joining the router container. Build: docker compose build.
 # Real time by default; GOALREACH_SPEED scales robot time. The mission service publishes the dashboard on 8080.
+# Every process restarts on its own (restart: unless-stopped), so the safety layers must not depend on the
+# others being up (README "Fail safe"): the supervisor keeps its latch in the supervisor-state volume.
+# The API token must come from the environment: `GOALREACH_API_TOKEN=... docker compose up`.
 x-goalreach: &goalreach
   build:
     context: .
@@ -24,9 +27,15 @@ services:
   robot:
     <<: *goalreach
     command: ["service", "robot"]
+  camera:
+    <<: *goalreach
+    command: ["service", "camera"]
   localization:
     <<: *goalreach
     command: ["service", "localization"]
+    environment:
+      <<: *env
+      GOALREACH_LOCALIZATION: stereo
   planner:
     <<: *goalreach
     command: ["service", "planner"]
@@ -36,6 +45,10 @@ services:
   supervisor:
     <<: *goalreach
     command: ["service", "supervisor"]
+    environment:
+      <<: *env
+      GOALREACH_STATE_DIR: /state
+    volumes: ["supervisor-state:/state"]
   mission:
     <<: *goalreach
     command: ["service", "mission"]
@@ -43,10 +56,11 @@ services:
       <<: *env
       GOALREACH_HTTP_HOST: 0.0.0.0
       GOALREACH_HTTP_PORT: "8080"
-      GOALREACH_API_TOKEN: change-me
+      GOALREACH_API_TOKEN: ${GOALREACH_API_TOKEN:?set GOALREACH_API_TOKEN to the API token}
       GOALREACH_DB_PATH: /data/mission.sqlite3
     volumes: ["mission-data:/data"]
     ports: ["8080:8080"]
 
 volumes:
   mission-data: {}
+  supervisor-state: {}

@@ -26,6 +26,7 @@ COMMAND_MODULES = (
     "services.supervisor.cli",
     "services.experiments.cli",
     "services.mission.cli",
+    "services.camera.cli",
 )
 # Verbs that group subcommands of several packages: ``goalreach train ffmap``, ``goalreach eval planner``.
 GROUPS = ("robot", "train", "eval", "bench", "experiment")
@@ -101,6 +102,13 @@ def _cmd_up(args: argparse.Namespace) -> int:
             updates["seed"] = args.seed
         if args.listen:
             updates["bus"] = {"connect": [args.listen]}
+        if args.localization is not None:
+            updates["localization"] = args.localization
+        elif settings.localization == "auto":
+            updates["localization"] = "stereo"
+        if settings.state_dir is None:
+            # The supervisor's latch must survive a restart of the supervisor (README "Fail safe").
+            updates["state_dir"] = "runs/state"
         settings = settings.with_updates(**updates)
     except SettingsError as exc:
         sys.stderr.write(f"goalreach up: {exc}\n")
@@ -116,6 +124,8 @@ def _cmd_up(args: argparse.Namespace) -> int:
             )
             return 2
         services = [s for s in services if s in wanted]
+    if settings.localization == "standin":
+        services = [s for s in services if s != "camera"]  # nobody would look at its frames
     listen = None if args.no_router else (args.listen or settings.bus.connect[0])
     return up(settings, router_listen=listen, services=services)
 
@@ -143,6 +153,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--listen", help="router endpoint (default: the first GOALREACH_ZENOH_CONNECT endpoint)")
     p.add_argument("--only", help="comma-separated subset of services to start")
     p.add_argument("--no-router", action="store_true", help="join an existing router instead of starting one")
+    p.add_argument(
+        "--localization",
+        choices=["stereo", "standin"],
+        help="pose source: stereo (camera + visual odometry, the default) or standin (no camera)",
+    )
     p.set_defaults(func=_cmd_up)
 
     groups = {

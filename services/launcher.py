@@ -25,7 +25,7 @@ from shared.settings import Settings
 log = logging.getLogger(__name__)
 
 # Start order: the robot owns time, the supervisor must see the others' tokens appear.
-SERVICE_ORDER = ("robot", "localization", "planner", "actuator", "supervisor", "mission")
+SERVICE_ORDER = ("robot", "camera", "localization", "planner", "actuator", "supervisor", "mission")
 PR_SET_PDEATHSIG = 1
 
 

@@ -26,6 +26,29 @@ WheelIndex = Annotated[int, Field(ge=0, lt=N_WHEELS)]
 Stamp = Annotated[float, Field(ge=0.0, description="robot time, s")]
 Seq = Annotated[int, Field(ge=0, description="per-publisher message counter")]
 
+# Bounded coordinates end to end (issue 15): every planar position on the bus lies within +-WORLD_LIMIT_M, so
+# no core ever meets a coordinate it cannot turn into a message again (an unbounded pose once made the
+# supervisor's brake raise on building a Point). The mission service's geofence is tighter still.
+WORLD_LIMIT_M = 1.0e4
+# Speeds no 6000 kg field robot reaches (its drives top out near 9 m/s at full stroke): anything beyond is
+# an impossible input, refused at the edge.
+SPEED_LIMIT_MPS = 20.0
+YAW_RATE_LIMIT_RADPS = 20.0
+Coord = Annotated[float, Field(ge=-WORLD_LIMIT_M, le=WORLD_LIMIT_M, description="m")]
+Angle = Annotated[float, Field(ge=-1.0e3, le=1.0e3, description="rad")]
+Speed = Annotated[float, Field(ge=-SPEED_LIMIT_MPS, le=SPEED_LIMIT_MPS, description="m/s")]
+YawRate = Annotated[float, Field(ge=-YAW_RATE_LIMIT_RADPS, le=YAW_RATE_LIMIT_RADPS, description="rad/s")]
+Epoch = Annotated[
+    int,
+    Field(
+        default=0,
+        ge=0,
+        lt=2**63,
+        description="robot session id, new at every robot start (0: the robot does not say); a consumer "
+        "that sees robot time go backwards resets only when the epoch changed",
+    ),
+]
+
 
 class MessageError(ValueError):
     """A payload that does not match its topic's message model."""
@@ -52,6 +75,7 @@ class WheelState(Message):
     )
     watchdog_tripped: bool = Field(default=False, description="drives neutral and brakes on: no command")
     lockstep: bool = Field(default=False, description="the robot waits for the answering wheel_cmd")
+    epoch: Epoch = 0
 
 
 class ActuatorTelemetry(BaseModel):
@@ -89,6 +113,7 @@ class Clock(Message):
     """
 
     lockstep: bool = False
+    epoch: Epoch = 0
 
 
 # --- robot -> localization ------------------------------------------------------------------------
@@ -97,11 +122,12 @@ class Clock(Message):
 class Truth(Message):
     """Ground-truth planar state of the simulated robot (absent on a real robot)."""
 
-    x_m: float
-    y_m: float
-    theta_rad: float
-    v_mps: float = Field(description="body forward speed, m/s")
-    omega_radps: float = Field(description="body yaw rate, rad/s")
+    x_m: Coord
+    y_m: Coord
+    theta_rad: Angle
+    v_mps: Speed = Field(description="body forward speed, m/s")
+    omega_radps: YawRate = Field(description="body yaw rate, rad/s")
+    epoch: Epoch = 0
 
 
 class TrackingState(StrEnum):
@@ -120,9 +146,9 @@ class Pose(Message):
     ``valid = false`` with its tracking state, so consumers can tell a lost track from a silent process.
     """
 
-    x_m: float
-    y_m: float
-    theta_rad: float
+    x_m: Coord
+    y_m: Coord
+    theta_rad: Angle
     valid: bool = True
     tracking: TrackingState = TrackingState.OK
     resets: int = Field(default=0, ge=0, description="map resets since start")
@@ -135,8 +161,8 @@ class Pose(Message):
 class Reference(Message):
     """The planner's (v, omega) reference for the pose with the same stamp, plus diagnostics."""
 
-    v_mps: float
-    omega_radps: float
+    v_mps: Speed
+    omega_radps: YawRate
     valid: bool = Field(default=True, description="false when the planner had no pose or no goal")
     goal_index: int = Field(default=-1, ge=-1)
     mission_id: str = Field(default="", max_length=64)
@@ -162,10 +188,12 @@ class Mode(StrEnum):
 class Command(Message):
     """Gated body reference for the actuator, with the safety circle's E and O for the RAC barrier."""
 
-    v_mps: float
-    omega_radps: float
-    E_m: float = Field(ge=0.0, description="distance of the pose from the safety-circle centre, m")
-    O_m: float = Field(gt=0.0, description="safety-circle radius, m")
+    v_mps: Speed
+    omega_radps: YawRate
+    E_m: float = Field(
+        ge=0.0, le=4 * WORLD_LIMIT_M, description="distance of the pose from the safety-circle centre, m"
+    )
+    O_m: float = Field(gt=0.0, le=4 * WORLD_LIMIT_M, description="safety-circle radius, m")
     mode: Mode = Mode.RUN
 
 
@@ -174,8 +202,8 @@ class Point(BaseModel):
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
 
-    x: float = Field(ge=-1.0e4, le=1.0e4, description="m")
-    y: float = Field(ge=-1.0e4, le=1.0e4, description="m")
+    x: float = Field(ge=-WORLD_LIMIT_M, le=WORLD_LIMIT_M, description="m")
+    y: float = Field(ge=-WORLD_LIMIT_M, le=WORLD_LIMIT_M, description="m")
 
 
 class FailurePolicy(StrEnum):
@@ -224,8 +252,8 @@ class ActiveGoal(Message):
     active: bool
     mission_id: str = Field(default="", max_length=64)
     goal_index: int = Field(default=-1, ge=-1, description="-1 for the safe site or no goal")
-    x_m: float = 0.0
-    y_m: float = 0.0
+    x_m: Coord = 0.0
+    y_m: Coord = 0.0
     goal_tol_m: float = Field(default=0.10, gt=0.0)
     is_safe_site: bool = False
 
@@ -289,6 +317,9 @@ class FaultKind(StrEnum):
     POSE_DELAY = "pose_delay"  # delayed: poses arrive ``magnitude`` s late
     WHEEL_STUCK = "wheel_stuck"  # wheel ``wheel`` seizes
     WHEEL_POWER_LOSS = "wheel_power_loss"  # wheel ``wheel``'s drive delivers no flow
+    CAMERA_BLACKOUT = "camera_blackout"  # off: the camera delivers black images
+    CAMERA_FREEZE = "camera_freeze"  # stuck: the camera repeats its last image
+    CAMERA_OCCLUSION = "camera_occlusion"  # garbage: the fraction ``magnitude`` of the image is covered
     CLEAR = "clear"  # clear every active fault of the receiving services
 
 
@@ -303,6 +334,7 @@ POSE_FAULTS = frozenset(
     }
 )
 WHEEL_FAULTS = frozenset({FaultKind.WHEEL_STUCK, FaultKind.WHEEL_POWER_LOSS})
+CAMERA_FAULTS = frozenset({FaultKind.CAMERA_BLACKOUT, FaultKind.CAMERA_FREEZE, FaultKind.CAMERA_OCCLUSION})
 
 
 class FaultTrigger(BaseModel):

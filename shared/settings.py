@@ -22,6 +22,8 @@ at import time. The launcher hands its settings to child processes with :meth:`S
 | GOALREACH_RECORD_DIR | record.directory (services append what they publish to <dir>/<service>.jsonl) | off |
 | GOALREACH_RECORD_TOPICS | record.topics (comma-separated; empty: every topic) | (every topic) |
 | GOALREACH_RECORD_TIMING | record.timing (also log when each message is put and received) | false |
+| GOALREACH_STATE_DIR | state_dir (safety state that must survive a restart: the supervisor's latch) | off |
+| GOALREACH_LOCALIZATION | localization (stereo, standin; auto: stereo if a camera is up) | auto |
 """
 
 from __future__ import annotations
@@ -99,6 +101,10 @@ class Settings(BaseModel):
     terrain: Literal["asphalt", "soft"] = "asphalt"
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
     record: RecordSettings = Field(default_factory=RecordSettings)
+    # Where the supervisor persists its latch and mission (README "Fail safe"); `goalreach up` and the
+    # compose file set it, a bare `goalreach service supervisor` without it warns that a restart forgets.
+    state_dir: Path | None = None
+    localization: Literal["auto", "stereo", "standin"] = "auto"
 
     @field_validator("robot_id")
     @classmethod
@@ -150,6 +156,8 @@ class Settings(BaseModel):
             ("SEED", "seed"),
             ("TERRAIN", "terrain"),
             ("LOG_LEVEL", "log_level"),
+            ("STATE_DIR", "state_dir"),
+            ("LOCALIZATION", "localization"),
         ):
             if (v := get(name)) is not None:
                 top[field] = v.upper() if field == "log_level" else v
@@ -176,9 +184,12 @@ class Settings(BaseModel):
             "SEED": str(self.seed),
             "TERRAIN": self.terrain,
             "LOG_LEVEL": self.log_level,
+            "LOCALIZATION": self.localization,
         }
         if self.bus.config_file is not None:
             env["ZENOH_CONFIG"] = str(self.bus.config_file)
+        if self.state_dir is not None:
+            env["STATE_DIR"] = str(self.state_dir)
         if self.record.directory is not None:
             env["RECORD_DIR"] = str(self.record.directory)
             env["RECORD_TOPICS"] = ",".join(self.record.topics)

@@ -22,8 +22,9 @@ SHARED_HANDBOOK = REPO.parent / "shared"
 
 def settings_for(endpoint: str, **changes: object) -> Settings:
     """Settings that join ``endpoint`` as a client (override with ``bus={...}``, ``clock={...}``, ...)."""
+    # The stand-in unless a test asks for vision: "auto" would wait for a camera first.
     base = Settings().with_updates(
-        bus={"connect": [endpoint], "connect_timeout_s": 10.0}, log_level="WARNING"
+        bus={"connect": [endpoint], "connect_timeout_s": 10.0}, log_level="WARNING", localization="standin"
     )
     return base.with_updates(**changes) if changes else base
 

@@ -73,6 +73,7 @@ class Spec:
     out_dir: Path | None = None
     zenoh_mode: str = "peer"
     timing: bool = False  # record put/receive times and add the per-hop breakdown to the result
+    localization: str = "standin"  # stereo: the camera renders, the localization runs vision
 
 
 @dataclass
@@ -138,13 +139,20 @@ def run_experiment(spec: Spec) -> dict[str, Any]:
         FaultKind(spec.fault)  # raises on an unknown kind
         if spec.fault_goal is None or not 1 <= spec.fault_goal <= len(spec.goals):
             raise ExperimentError(f"--fault-goal must be between 1 and {len(spec.goals)}")
-    out_dir = spec.out_dir or Path("runs") / f"experiment-{spec.terrain}-seed{spec.seed}"
+    suffix = "" if spec.localization == "standin" else f"-{spec.localization}"
+    out_dir = spec.out_dir or Path("runs") / f"experiment-{spec.terrain}-seed{spec.seed}{suffix}"
     out_dir.mkdir(parents=True, exist_ok=True)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     record_dir = out_dir / "record"
     for stale in [*record_dir.glob("*.jsonl"), *record_dir.glob("*.timing.tsv")]:
         stale.unlink()  # the recorders append; a reused directory starts empty
+    state_dir = out_dir / "state"
+    for stale in state_dir.glob("*/supervisor.json"):
+        stale.unlink()  # a fresh run: no latch from an earlier one
+    stack = STACK if spec.localization == "standin" else ("robot", "camera", *STACK[1:])
     settings = Settings().with_updates(
+        localization=spec.localization,
+        state_dir=str(state_dir),
         bus={"mode": spec.zenoh_mode, "connect": [endpoint]},
         clock={"mode": "lockstep", "lockstep_timeout_s": 2.0},
         terrain=spec.terrain,
@@ -153,7 +161,7 @@ def run_experiment(spec: Spec) -> dict[str, Any]:
         log_level="INFO",
         record={"directory": str(record_dir), "topics": [t.value for t in RECORDED], "timing": spec.timing},
     )
-    wait_for = ",".join((*STACK[1:], "mission"))
+    wait_for = ",".join((*stack[1:], "mission"))
     group = ProcessGroup()
     record = Record(expect_fault=spec.fault is not None)
     mission_id = f"exp-{spec.terrain}-{spec.seed}"
@@ -165,7 +173,7 @@ def run_experiment(spec: Spec) -> dict[str, Any]:
             settings,
             group,
             router_listen=endpoint,
-            services=STACK,
+            services=stack,
             service_args={"robot": ["--wait-for", wait_for]},
             log_dir=str(out_dir),
         )
@@ -177,8 +185,8 @@ def run_experiment(spec: Spec) -> dict[str, Any]:
             bus.subscribe(Topic.CLOCK, record.on_message)
             alive = AliveSet()
             bus.watch_alive(alive.update)
-            if not alive.wait_for(settings.robot_id, set(STACK), 60.0):
-                missing = set(STACK) - alive.services(settings.robot_id)
+            if not alive.wait_for(settings.robot_id, set(stack), 60.0):
+                missing = set(stack) - alive.services(settings.robot_id)
                 raise ExperimentError(
                     f"services did not come up: {', '.join(sorted(missing))} (logs in {out_dir})"
                 )
@@ -332,6 +340,7 @@ def summarize(spec: Spec, record: Record, wall_s: float, mission_id: str) -> dic
         "terrain": spec.terrain,
         "seed": spec.seed,
         "profile": spec.profile,
+        "localization": spec.localization,
         "goals": goals,
         "rmse_m": math.sqrt(sum(e * e for e in errors) / len(errors)) if errors else None,
         "rmse_truth_m": math.sqrt(sum(e * e for e in truth_errors) / len(truth_errors))

@@ -1,26 +1,37 @@
-"""``goalreach service localization``: the pose stream (stand-in source: SLAM-like noise on ground truth)."""
+"""``goalreach service localization``: the pose stream, from stereo vision or the ground-truth stand-in."""
 
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 import sys
 
 from services.localization.core import PoseStandin
 from services.localization.node import LocalizationNode
-from shared.bus import Bus
+from services.localization.vision import VisionLocalizer
+from shared.bus import AliveSet, Bus
 from shared.params import ParamsError, load_params
 from shared.runtime import serve
 from shared.settings import Settings, SettingsError
+
+# auto: how long to look for a camera's liveliness token before falling back to the stand-in. The camera
+# builds its world (about 2 s) before it declares the token.
+CAMERA_WAIT_S = 15.0
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="goalreach service localization", description=__doc__)
     parser.add_argument(
         "--source",
-        choices=["standin"],
-        default="standin",
-        help="pose source (the stereo pipeline will be the second)",
+        choices=["auto", "stereo", "standin"],
+        help="pose source: stereo (the camera's pairs), standin (ground truth + SLAM-like noise), or auto: "
+        "stereo when a camera is up (default: GOALREACH_LOCALIZATION, else auto)",
+    )
+    parser.add_argument(
+        "--initial-pose",
+        default="0,0,0",
+        help="x,y,theta of the SLAM frame's origin in the world (stereo; default 0,0,0: the robot's start)",
     )
     parser.add_argument("--seed", type=int, help="noise seed; overrides GOALREACH_SEED")
     args = parser.parse_args(argv)
@@ -28,13 +39,32 @@ def main(argv: list[str] | None = None) -> int:
         settings = Settings.from_env(os.environ)
         if args.seed is not None:
             settings = settings.with_updates(seed=args.seed)
+        if args.source is not None:
+            settings = settings.with_updates(localization=args.source)
         params = load_params(settings.profile)
+        x0, y0, t0 = (float(v) for v in args.initial_pose.split(","))
     except (SettingsError, ParamsError) as exc:
         sys.stderr.write(f"goalreach service localization: {exc}\n")
         return 2
+    except ValueError:
+        sys.stderr.write(
+            f"goalreach service localization: --initial-pose must be x,y,theta, got {args.initial_pose!r}\n"
+        )
+        return 2
+
+    def make_vision() -> VisionLocalizer:
+        return VisionLocalizer(params.localization, settings.seed, initial_pose=(x0, y0, t0))
 
     def build(bus: Bus) -> LocalizationNode:
-        return LocalizationNode(bus, settings, PoseStandin(params.localization, settings.seed))
+        source = settings.localization
+        if source == "auto":
+            alive = AliveSet()
+            bus.watch_alive(alive.update)
+            source = "stereo" if alive.wait_for(settings.robot_id, {"camera"}, CAMERA_WAIT_S) else "standin"
+        logging.getLogger("localization").info("pose source: %s", source)
+        if source == "stereo":
+            return LocalizationNode(bus, settings, vision=make_vision(), make_vision=make_vision)
+        return LocalizationNode(bus, settings, standin=PoseStandin(params.localization, settings.seed))
 
     return serve("localization", settings, build)
 

@@ -1,4 +1,5 @@
-"""Localization subcommands: ``goalreach eval stereo``, the stereo odometry core on a KITTI-format excerpt.
+"""Localization subcommands: ``goalreach eval stereo``, the stereo odometry core on a KITTI-format excerpt,
+and ``goalreach bench stereo``, its speed per stage and the accuracy-speed sweep (:mod:`.bench`).
 
 The folder holds ``image_l/*.png`` and ``image_r/*.png`` (rectified 8-bit pairs with the same names),
 ``calib.txt`` (P0 and P1, row-major 3x4) and ``poses.txt`` (the ground truth, one KITTI pose per frame). The
@@ -25,6 +26,7 @@ log = logging.getLogger("goalreach.localization")
 
 PROG = "goalreach eval stereo"
 DEFAULT_OUT = Path("runs/eval-stereo")
+DEFAULT_DATA = Path("../shared/datasets/kitti-stereo-excerpt-1")
 PROGRESS_EVERY = 10
 
 
@@ -39,6 +41,36 @@ def register(commands: Any, groups: dict[str, Any]) -> None:
     p.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"output folder (default: {DEFAULT_OUT})")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_eval_stereo)
+
+    p = groups["bench"].add_parser(
+        "stereo", help="stereo odometry ms per stage on one core, and the accuracy-speed sweep (--sweep)"
+    )
+    p.add_argument(
+        "--data", type=Path, default=DEFAULT_DATA, help=f"KITTI-format folder (default: {DEFAULT_DATA})"
+    )
+    p.add_argument("--frames", type=int, help="use the first N frames (default: all)")
+    p.add_argument(
+        "--width", type=int, default=640, help="also resampled to this width (default 640; 0: off)"
+    )
+    p.add_argument(
+        "--height",
+        type=int,
+        default=480,
+        help="resampled height (default 480, the camera's; 0: keep the aspect)",
+    )
+    p.add_argument("--crop", action="store_true", help="crop about the centre instead of resizing")
+    p.add_argument("--repeats", type=int, default=3, help="runs per measurement, median reported (default 3)")
+    p.add_argument(
+        "--sweep", action="store_true", help="also the accuracy-speed table over the configurations"
+    )
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_bench_stereo)
+
+
+def _bench_stereo(args: argparse.Namespace) -> int:
+    from services.localization.bench import bench_stereo
+
+    return bench_stereo(args)
 
 
 @dataclass(frozen=True)
@@ -80,7 +112,7 @@ def find_sequence(data: Path, frames: int | None) -> Sequence:
     return Sequence(left, right, data / "calib.txt", data / "poses.txt")
 
 
-def _read_gray(path: Path) -> np.ndarray:
+def read_gray(path: Path) -> np.ndarray:
     import cv2
 
     image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
@@ -120,7 +152,7 @@ def _eval_stereo(args: argparse.Namespace) -> int:
     counts = {state: 0 for state in TrackingState}
     for i, (left_path, right_path) in enumerate(zip(seq.left, seq.right, strict=True)):
         try:
-            left, right = _read_gray(left_path), _read_gray(right_path)
+            left, right = read_gray(left_path), read_gray(right_path)
             t0 = time.perf_counter()
             frame = vo.process(left, right)
             wall_ms.append(1000.0 * (time.perf_counter() - t0))

@@ -68,9 +68,7 @@ class PoseStandin:
         self.bias = [0.0, 0.0]
         self.resets = 0
         self.lost = False
-        self.last_output: PoseEstimate | None = None
-        self.history: deque[tuple[float, PoseEstimate]] = deque(maxlen=400)
-        self.jump_direction: dict[str, float] = {}
+        self.injector = PoseFaults(self.rng)
 
     def process(
         self, stamp_s: float, x_m: float, y_m: float, theta_rad: float, faults: list[ActiveFault]
@@ -96,7 +94,7 @@ class PoseStandin:
             out = PoseEstimate(
                 *(self.filtered or z), valid=False, tracking=TrackingState.LOST, resets=self.resets
             )
-            self.history.append((stamp_s, out))
+            self.injector.record(stamp_s, out)
             return out
         tracking = TrackingState.OK
         if self.lost:
@@ -112,8 +110,26 @@ class PoseStandin:
             a = self.alpha
             self.filtered = (fx + a * (z[0] - fx), fy + a * (z[1] - fy), wrap_pi(ft + a * wrap_pi(z[2] - ft)))
         out = PoseEstimate(*self.filtered, valid=True, tracking=tracking, resets=self.resets)
-        self.history.append((stamp_s, out))
+        self.injector.record(stamp_s, out)
+        return self.injector.apply(stamp_s, out, kinds)
 
+
+class PoseFaults:
+    """The pose faults of the module docstring, applied to an estimate (the stand-in's or the stereo
+    pipeline's), so both sources fail the same way. Draws from the caller's generator: a seeded stream."""
+
+    def __init__(self, rng: np.random.Generator) -> None:
+        self.rng = rng
+        self.last_output: PoseEstimate | None = None
+        self.history: deque[tuple[float, PoseEstimate]] = deque(maxlen=400)
+        self.jump_direction: dict[str, float] = {}
+
+    def record(self, stamp_s: float, estimate: PoseEstimate) -> None:
+        """Remember the fault-free estimate of a frame (for ``pose_delay``)."""
+        self.history.append((stamp_s, estimate))
+
+    def apply(self, stamp_s: float, out: PoseEstimate, kinds: dict[FaultKind, ActiveFault]) -> PoseEstimate:
+        """What the consumers see of ``out`` under the active faults ``kinds``."""
         if FaultKind.POSE_DELAY in kinds:
             delay = magnitude(kinds[FaultKind.POSE_DELAY])
             old = [e for t, e in self.history if t <= stamp_s - delay + 1e-9]

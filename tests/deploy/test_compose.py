@@ -30,7 +30,7 @@ def test_compose_runs_the_router_and_every_service() -> None:
 def test_compose_environment_is_valid_goalreach_settings() -> None:
     services = load()["services"]
     for name, svc in services.items():
-        env = {k: str(v) for k, v in svc["environment"].items()}
+        env = {k: str(v) for k, v in svc["environment"].items() if not str(v).startswith("${")}
         settings = Settings.from_env(env)
         assert settings.bus.connect == ["tcp/router:7447"], name
         assert not settings.bus.multicast_scouting
@@ -48,3 +48,13 @@ def test_compose_builds_from_the_dockerfile_that_installs_the_package() -> None:
     assert install and all("train" not in line and "torch" not in line for line in install), (
         "running services must not need torch"
     )
+
+
+def test_compose_keeps_the_latch_and_requires_the_token() -> None:
+    services = load()["services"]
+    sup = services["supervisor"]
+    state = sup["environment"]["GOALREACH_STATE_DIR"]
+    assert any(v.endswith(":" + state) for v in sup["volumes"]), "the latch must outlive the container"
+    token = services["mission"]["environment"]["GOALREACH_API_TOKEN"]
+    assert token.startswith("${GOALREACH_API_TOKEN:?"), "no default API token: compose must refuse without one"
+    assert services["localization"]["environment"]["GOALREACH_LOCALIZATION"] == "stereo"

@@ -22,8 +22,8 @@ needs_data = pytest.mark.skipif(
     not (DATA / "calib.txt").is_file(), reason=f"KITTI stereo excerpt not found at {DATA}"
 )
 
-# Measured on the excerpt (51 frames, opencv-python-headless 5.1.0): ATE 0.123 m, RPE 0.0168 m / 1.25 %,
-# final drift 0.69 % of 59.9 m, all frames OK, at least 100 PnP inliers per frame. Bounds with margin:
+# Measured on the excerpt (51 frames, opencv-python-headless 5.1.0): ATE 0.076 m, RPE 0.0122 m / 0.94 %,
+# final drift 0.63 % of 59.9 m, all frames OK, at least 100 PnP inliers per frame. Bounds with margin:
 ATE_MAX_M = 0.3
 RPE_MAX_M = 0.03
 RPE_MAX_PCT = 2.0

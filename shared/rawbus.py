@@ -1,0 +1,114 @@
+"""Binary publish/subscribe next to the typed JSON :class:`shared.bus.Bus`: for payloads that are not a
+JSON model, such as the stereo frames of :mod:`shared.frames`.
+
+The same rules as the typed bus hold: keys from :mod:`shared.keys`, streams drop under congestion rather
+than block the sender, express (no batching delay), entities registered with the bus so that
+:meth:`Bus.close` undeclares them, and a payload that is too large or fails to decode is logged
+(rate-limited, through the bus's drop log), counted in the bus's :class:`~shared.bus.BusStats` and
+dropped before it reaches a service's core. The size cap is checked on the received sample before a byte
+is copied or parsed.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+from typing import Generic, TypeVar
+
+import zenoh
+
+from shared.bus import Bus, BusStats
+from shared.keys import Topic, key, parse_key
+
+T = TypeVar("T")
+
+
+class RawPublisher:
+    """Publishes raw payloads on one topic; notes put times for the flight recorder's timing."""
+
+    def __init__(self, bus: Bus, topic: Topic, *, robot_id: str | None = None) -> None:
+        self.topic = topic
+        self._publisher = bus.session.declare_publisher(
+            key(robot_id or bus.robot_id, topic),
+            congestion_control=zenoh.CongestionControl.DROP,
+            express=True,
+        )
+        bus._entities.append(self._publisher)
+        rec = bus.recorder
+        self._timing = rec if rec is not None and rec.timing else None
+        self._lock = threading.Lock()
+
+    def put(self, payload: bytes, stamp_s: float) -> None:
+        """Send ``payload``; ``stamp_s`` (robot time of its content) only labels the timing record."""
+        with self._lock:
+            if self._timing is not None:
+                self._timing.mark("put", self.topic, stamp_s, time.perf_counter())
+            self._publisher.put(payload)
+
+
+def raw_publisher(bus: Bus, topic: Topic, *, robot_id: str | None = None) -> RawPublisher:
+    """Declare a raw publisher for ``topic`` of this bus's robot (or ``robot_id``)."""
+    return RawPublisher(bus, topic, robot_id=robot_id)
+
+
+class _RawCallback(Generic[T]):
+    def __init__(
+        self,
+        bus: Bus,
+        topic: Topic,
+        on_message: Callable[[str, T], None],
+        decode: Callable[[bytes], T],
+        max_bytes: int,
+        stamp_of: Callable[[T], float] | None,
+    ) -> None:
+        self.bus, self.topic, self.on_message, self.decode = bus, topic, on_message, decode
+        self.max_bytes, self.stamp_of = max_bytes, stamp_of
+        rec = bus.recorder
+        self.timing = rec if rec is not None and rec.timing else None
+
+    def __call__(self, sample: zenoh.Sample) -> None:
+        entered = time.perf_counter() if self.timing is not None else 0.0
+        size = len(sample.payload)
+        stats, name = self.bus.stats, self.topic.value
+        if size > self.max_bytes:
+            BusStats._bump(stats.oversize, name)
+            self.bus._drops.warn(
+                self.topic.value, f"{sample.key_expr}: {size} bytes, at most {self.max_bytes}"
+            )
+            return
+        try:
+            sender, _ = parse_key(str(sample.key_expr))
+            msg = self.decode(sample.payload.to_bytes())
+        except ValueError as exc:  # FrameError and every decoder's own errors derive from it
+            BusStats._bump(stats.malformed, name)
+            self.bus._drops.warn(self.topic.value, f"{sample.key_expr}: {exc}")
+            return
+        BusStats._bump(stats.received, name)
+        if self.timing is not None and self.stamp_of is not None:
+            self.timing.mark("rcv", self.topic, self.stamp_of(msg), entered)
+        self.on_message(sender, msg)
+
+
+def subscribe_raw(
+    bus: Bus,
+    topic: Topic,
+    on_message: Callable[[str, T], None],
+    *,
+    decode: Callable[[bytes], T],
+    max_bytes: int,
+    robot_id: str | None = None,
+    stamp_of: Callable[[T], float] | None = None,
+) -> zenoh.Subscriber[None]:
+    """Subscribe to raw payloads of ``topic``; ``on_message(robot_id, decode(payload))`` for each good one.
+
+    A payload over ``max_bytes`` is dropped before it is copied; one whose ``decode`` raises ValueError is
+    dropped. ``robot_id="*"`` subscribes to every robot. ``stamp_of`` labels receipts in the timing record.
+    """
+    rid = robot_id or bus.robot_id
+    key_expr = f"goalreach/{rid}/{topic.value}" if rid == "*" else key(rid, topic)
+    sub = bus.session.declare_subscriber(
+        key_expr, _RawCallback(bus, topic, on_message, decode, max_bytes, stamp_of)
+    )
+    bus._entities.append(sub)
+    return sub
