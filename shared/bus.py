@@ -55,7 +55,6 @@ DEFAULT_MAX_PAYLOAD_BYTES = 8 * 1024
 MAX_PAYLOAD_BYTES: dict[Topic, int] = {Topic.MISSION_GOAL: 128 * 1024}
 # diag/ping echoes: a round-trip probe needs a few bytes, never megabytes.
 MAX_PING_BYTES = 1024
-MAX_MESSAGE_BYTES = 4 * 1024 * 1024  # Zenoh's reassembly limit per message, every session
 
 
 def max_payload_bytes(topic: Topic) -> int:
@@ -99,9 +98,6 @@ def zenoh_config(bus: BusSettings) -> zenoh.Config:
     if listen:
         conf.insert_json5("listen/endpoints", json.dumps(listen))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(bus.multicast_scouting))
-    # Zenoh reassembles messages of up to 1 GiB by default: a flood of huge fragments would make every
-    # session hold that much. The largest message of the contract is a stereo pair (0.6 MB).
-    conf.insert_json5("transport/link/rx/max_message_size", json.dumps(MAX_MESSAGE_BYTES))
     return conf
 
 

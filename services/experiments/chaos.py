@@ -32,12 +32,14 @@ import os
 import secrets
 import signal
 import subprocess
+import sys
 import threading
 import time
 import urllib.error
 import urllib.request
-from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -128,6 +130,7 @@ class ChaosSpec:
     flood_seconds: float = 2.0
     out_dir: Path = Path("runs/chaos")
     kill_window_s: tuple[float, float] = (8.0, 16.0)  # robot time of the kill, drawn per scenario
+    load_speeds: tuple[float, ...] = ()  # real-time speeds of the CPU-hog scenario
 
 
 def _rss_kb(pid: int) -> int:
@@ -455,10 +458,10 @@ def _after_restart(stack: Stack, obs: Observer, res: KillResult, mission_id: str
     res.resumed = obs.wait(going, 40.0)
 
 
-def run_stamps(spec: ChaosSpec) -> StampResult:
-    """A far-future and a backwards stamp on every robot-time stream while the robot drives."""
-    res = StampResult()
-    stack = Stack(spec, "stamps")
+@contextmanager
+def _driving(spec: ChaosSpec, name: str) -> Iterator[tuple[Stack, Any, Observer]]:
+    """A stack with the mission submitted and the robot driving; stopped on exit."""
+    stack = Stack(spec, name)
     try:
         stack.start_one("router")
         with open_session(stack.settings.bus) as session:
@@ -467,41 +470,50 @@ def run_stamps(spec: ChaosSpec) -> StampResult:
             _bring_up(stack, obs)
             if _wait_moving(obs, 4.0, 60.0) is None:
                 raise ChaosError("the robot never drove")
-            window = 3.0  # wall seconds
-            with obs.lock:
-                n0 = len(obs.commands)
-            time.sleep(window)
-            with obs.lock:
-                res.commands_before_per_s = (len(obs.commands) - n0) / window
-                brakes0 = obs.transitions_to_brake
-            now = obs.last_truth()
-            t = now.stamp_s if now is not None else 0.0
-            # Raw puts from a session that is no service: exactly what an intruder on the bus could send.
-            forged: list[tuple[Topic, Any]] = []
-            for stamp in (1.0e6, max(0.0, t - 30.0)):
-                forged += [
-                    (Topic.CLOCK, Clock(stamp_s=stamp, seq=0)),
-                    (Topic.POSE, Pose(stamp_s=stamp, x_m=0.0, y_m=0.0, theta_rad=0.0)),
-                    (Topic.REFERENCE, Reference(stamp_s=stamp, v_mps=1.0, omega_radps=0.0)),
-                    (Topic.COMMAND, Command(stamp_s=stamp, v_mps=1.0, omega_radps=0.0, E_m=0.0, O_m=1.0)),
-                    (Topic.WHEEL_STATE, WheelState(stamp_s=stamp, wheel_speed_mps=[0.0] * 4)),
-                    (Topic.WHEEL_CMD, WheelCmd(stamp_s=stamp, u=[1.0] * 4)),
-                    (Topic.TRUTH, Truth(stamp_s=stamp, x_m=0, y_m=0, theta_rad=0, v_mps=0, omega_radps=0)),
-                ]
-            for topic, msg in forged:
-                session.put(key(stack.settings.robot_id, topic), msg.model_dump_json().encode())
-                res.injected.append(f"{topic.value}@{msg.stamp_s:g}")
-            with obs.lock:
-                n1 = len(obs.commands)
-            time.sleep(window)
-            with obs.lock:
-                res.commands_after_per_s = (len(obs.commands) - n1) / window
-                res.brakes = obs.transitions_to_brake - brakes0
-            last = obs.last_truth()
-            res.moving_after = last is not None and abs(last.v_mps) > 0.05
-            bus.close()
+            try:
+                yield stack, session, obs
+            finally:
+                bus.close()
     finally:
         stack.stop()
+
+
+def run_stamps(spec: ChaosSpec) -> StampResult:
+    """A far-future and a backwards stamp on every robot-time stream while the robot drives."""
+    res = StampResult()
+    with _driving(spec, "stamps") as (stack, session, obs):
+        window = 3.0  # wall seconds
+        with obs.lock:
+            n0 = len(obs.commands)
+        time.sleep(window)
+        with obs.lock:
+            res.commands_before_per_s = (len(obs.commands) - n0) / window
+            brakes0 = obs.transitions_to_brake
+        now = obs.last_truth()
+        t = now.stamp_s if now is not None else 0.0
+        # Raw puts from a session that is no service: exactly what an intruder on the bus could send.
+        forged: list[tuple[Topic, Any]] = []
+        for stamp in (1.0e6, max(0.0, t - 30.0)):
+            forged += [
+                (Topic.CLOCK, Clock(stamp_s=stamp, seq=0)),
+                (Topic.POSE, Pose(stamp_s=stamp, x_m=0.0, y_m=0.0, theta_rad=0.0)),
+                (Topic.REFERENCE, Reference(stamp_s=stamp, v_mps=1.0, omega_radps=0.0)),
+                (Topic.COMMAND, Command(stamp_s=stamp, v_mps=1.0, omega_radps=0.0, E_m=0.0, O_m=1.0)),
+                (Topic.WHEEL_STATE, WheelState(stamp_s=stamp, wheel_speed_mps=[0.0] * 4)),
+                (Topic.WHEEL_CMD, WheelCmd(stamp_s=stamp, u=[1.0] * 4)),
+                (Topic.TRUTH, Truth(stamp_s=stamp, x_m=0, y_m=0, theta_rad=0, v_mps=0, omega_radps=0)),
+            ]
+        for topic, msg in forged:
+            session.put(key(stack.settings.robot_id, topic), msg.model_dump_json().encode())
+            res.injected.append(f"{topic.value}@{msg.stamp_s:g}")
+        with obs.lock:
+            n1 = len(obs.commands)
+        time.sleep(window)
+        with obs.lock:
+            res.commands_after_per_s = (len(obs.commands) - n1) / window
+            res.brakes = obs.transitions_to_brake - brakes0
+        last = obs.last_truth()
+        res.moving_after = last is not None and abs(last.v_mps) > 0.05
     res.rejected = _rejections(stack.dir)
     return res
 
@@ -520,52 +532,97 @@ def _rejections(log_dir: Path) -> dict[str, int]:
 def run_flood(spec: ChaosSpec) -> FloodResult:
     """Junk and oversized payloads on every key at ``flood_rate_hz`` for ``flood_seconds``."""
     res = FloodResult(rate_hz=spec.flood_rate_hz, seconds=spec.flood_seconds)
-    stack = Stack(spec, "flood")
+    with _driving(spec, "flood") as (stack, session, obs):
+        rss0 = {n: _rss_kb(p.pid) for n, p in stack.procs.items()}
+        with obs.lock:
+            brakes0 = obs.transitions_to_brake
+            obs.delays_s.clear()
+        keys = [key(stack.settings.robot_id, t) for t in Topic]
+        pubs = [session.declare_publisher(k, congestion_control=_drop()) for k in keys]
+        junk = b'{"stamp_s": 1, "seq": "x", "junk": ' + b"0" * 64 + b"}"
+        big = b"{" + b" " * (1 << 20) + b"}"
+        period = 1.0 / spec.flood_rate_hz
+        start = time.monotonic()
+        next_t = start
+        i = 0
+        while (now := time.monotonic()) - start < spec.flood_seconds:
+            if now < next_t:
+                time.sleep(min(next_t - now, 0.001))
+                continue
+            pub = pubs[i % len(pubs)]
+            if i % 500 == 0:
+                pub.put(big)
+                res.oversize_sent += 1
+            else:
+                pub.put(junk)
+            res.sent += 1
+            i += 1
+            next_t += period
+        time.sleep(2.0)
+        with obs.lock:
+            delays = sorted(obs.delays_s)
+            res.brakes = obs.transitions_to_brake - brakes0
+        if delays:
+            res.pose_to_command_p50_ms = 1e3 * delays[len(delays) // 2]
+            res.pose_to_command_p99_ms = 1e3 * delays[min(len(delays) - 1, int(0.99 * len(delays)))]
+        res.rss_growth_kb = {n: _rss_kb(p.pid) - rss0[n] for n, p in stack.procs.items()}
+        for pub in pubs:
+            pub.undeclare()
+    return res
+
+
+@dataclass
+class LoadResult:
+    speed: float
+    hogs: int = 0
+    completed: bool = False
+    brakes: list[str] = field(default_factory=list)
+    robot_s: float = math.nan
+    wall_s: float = math.nan
+    notes: list[str] = field(default_factory=list)
+
+
+def _hogs(n: int, seconds: float) -> list[subprocess.Popen[bytes]]:
+    """``n`` busy loops at the services' own priority, each ending by itself after ``seconds``."""
+    code = f"import time\nend = time.monotonic() + {seconds}\nwhile time.monotonic() < end:\n    pass\n"
+    return [subprocess.Popen([sys.executable, "-c", code]) for _ in range(n)]
+
+
+def run_load(spec: ChaosSpec, speed: float, timeout_s: float = 600.0) -> LoadResult:
+    """The whole mission in real time at ``speed`` with a CPU hog on every core: finished, no brake?"""
+    res = LoadResult(speed)
+    stack = Stack(replace(spec, speed=speed), f"load-x{speed:g}")
+    n = os.cpu_count() or 2
+    hogs: list[subprocess.Popen[bytes]] = []
     try:
         stack.start_one("router")
         with open_session(stack.settings.bus) as session:
             bus = Bus(session, stack.settings.robot_id, "chaos")
             obs = Observer(bus)
             _bring_up(stack, obs)
-            if _wait_moving(obs, 4.0, 60.0) is None:
-                raise ChaosError("the robot never drove")
-            rss0 = {n: _rss_kb(p.pid) for n, p in stack.procs.items()}
-            with obs.lock:
-                brakes0 = obs.transitions_to_brake
-                obs.delays_s.clear()
-            keys = [key(stack.settings.robot_id, t) for t in Topic]
-            pubs = [session.declare_publisher(k, congestion_control=_drop()) for k in keys]
-            junk = b'{"stamp_s": 1, "seq": "x", "junk": ' + b"0" * 64 + b"}"
-            big = b"{" + b" " * (1 << 20) + b"}"
-            period = 1.0 / spec.flood_rate_hz
-            start = time.monotonic()
-            next_t = start
-            i = 0
-            while (now := time.monotonic()) - start < spec.flood_seconds:
-                if now < next_t:
-                    time.sleep(min(next_t - now, 0.001))
-                    continue
-                pub = pubs[i % len(pubs)]
-                if i % 500 == 0:
-                    pub.put(big)
-                    res.oversize_sent += 1
-                else:
-                    pub.put(junk)
-                res.sent += 1
-                i += 1
-                next_t += period
-            time.sleep(2.0)
-            with obs.lock:
-                delays = sorted(obs.delays_s)
-                res.brakes = obs.transitions_to_brake - brakes0
-            if delays:
-                res.pose_to_command_p50_ms = 1e3 * delays[len(delays) // 2]
-                res.pose_to_command_p99_ms = 1e3 * delays[min(len(delays) - 1, int(0.99 * len(delays)))]
-            res.rss_growth_kb = {n: _rss_kb(p.pid) - rss0[n] for n, p in stack.procs.items()}
-            for pub in pubs:
-                pub.undeclare()
+            hogs = _hogs(n, timeout_s)
+            res.hogs = n
+            started = time.monotonic()
+
+            def ended() -> bool:
+                st = obs.state
+                return st is not None and (st.reason == "mission_complete" or st.mode == Mode.BRAKE)
+
+            obs.wait(ended, timeout_s, step_s=0.2)
+            res.wall_s = time.monotonic() - started
+            st = obs.state
+            if st is not None:
+                res.completed = st.reason == "mission_complete"
+                res.robot_s = st.stamp_s
+                if st.mode == Mode.BRAKE:
+                    res.brakes.append(f"{st.stamp_s:.2f} s {st.reason}")
             bus.close()
+    except (ChaosError, LaunchError) as exc:
+        res.notes.append(str(exc))
     finally:
+        for h in hogs:
+            h.kill()
+            h.wait()
         stack.stop()
     return res
 
@@ -594,4 +651,11 @@ def run_campaign(spec: ChaosSpec, progress: Callable[[str], None] | None = None)
     if spec.flood:
         say("flood ...")
         out["flood"] = asdict(run_flood(spec))
+    if spec.load_speeds:
+        out["load"] = []
+        for speed in spec.load_speeds:
+            say(f"load: the mission at speed {speed:g} with a CPU hog on every core ...")
+            lr = run_load(spec, speed)
+            say(f"load x{speed:g}: completed {lr.completed}, brakes {lr.brakes}")
+            out["load"].append(asdict(lr))
     return out

@@ -57,6 +57,18 @@ def register(commands: Any, groups: dict[str, Any]) -> None:
     _common(p)
     p.set_defaults(func=_field)
 
+    p = groups["experiment"].add_parser(
+        "realtime", help="the stack in real time: frames dropped and frame-to-pose latency per camera frame"
+    )
+    p.add_argument("--seconds", type=float, default=300.0, help="wall seconds of mission (default 300)")
+    p.add_argument("--speed", type=float, default=1.0, help="robot seconds per wall second (default 1)")
+    p.add_argument("--localization", choices=["stereo", "standin"], default="stereo", help="default stereo")
+    p.add_argument("--terrain", choices=["asphalt", "soft"], default="asphalt")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, default=Path("runs/realtime"), help="logs, timing, result.json")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=_realtime)
+
     p = commands.add_parser(
         "chaos",
         help="the fail-safe campaign: kill each process, forged stamps, junk floods (README 'Fail safe')",
@@ -73,6 +85,11 @@ def register(commands: Any, groups: dict[str, Any]) -> None:
     p.add_argument("--no-flood", action="store_true", help="skip the junk-flood scenario")
     p.add_argument("--flood-rate", type=float, default=10_000.0, help="junk messages per second (1e4)")
     p.add_argument("--flood-seconds", type=float, default=2.0, help="how long the flood lasts (default 2)")
+    p.add_argument(
+        "--load",
+        default="",
+        help="comma-separated real-time speeds: the whole mission at each with a CPU hog on every core",
+    )
     p.add_argument("--out", type=Path, default=Path("runs/chaos"), help="logs and result.json")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_chaos)
@@ -221,6 +238,12 @@ def chaos_table(result: dict[str, Any]) -> str:
             f"p99 {fl['pose_to_command_p99_ms']:.2f} ms (T_s = 50 ms); brakes {fl['brakes']}; "
             f"RSS growth kB {fl['rss_growth_kb']}"
         )
+    for ld in result.get("load", []):
+        text += (
+            f"\n\nload, speed {ld['speed']:g}, {ld['hogs']} CPU hogs: completed {ld['completed']}, "
+            f"robot {_num(ld['robot_s'], '.1f')} s in {_num(ld['wall_s'], '.1f')} s wall, "
+            f"brakes {ld['brakes']}"
+        )
     return text
 
 
@@ -243,6 +266,7 @@ def _chaos(args: argparse.Namespace) -> int:
         flood_rate_hz=args.flood_rate,
         flood_seconds=args.flood_seconds,
         out_dir=args.out,
+        load_speeds=tuple(float(v) for v in args.load.split(",") if v.strip()),
     )
     try:
 
@@ -257,4 +281,33 @@ def _chaos(args: argparse.Namespace) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "result.json").write_text(json.dumps(result, indent=2, default=str))
     emit(result, args.json, result["markdown"])
+    return 0
+
+
+def _realtime(args: argparse.Namespace) -> int:
+    from services.experiments.realtime import RealtimeError, RealtimeSpec, run_realtime
+
+    spec = RealtimeSpec(
+        seconds=args.seconds,
+        speed=args.speed,
+        localization=args.localization,
+        terrain=args.terrain,
+        seed=args.seed,
+        out_dir=args.out,
+    )
+    try:
+        result = run_realtime(spec)
+    except RealtimeError as exc:
+        raise SystemExit(f"goalreach experiment realtime: {exc}") from exc
+    (args.out / "result.json").write_text(json.dumps(result, indent=2))
+    rows = [[name, ms] for name, ms in result["stage_ms_median"].items()]
+    table = markdown_table(["stage (median per frame)", "ms"], rows)
+    table += (
+        f"\n\n{result['localization']}, speed {result['speed']}, {result['seconds']:.0f} s: "
+        f"{result['frames_produced']} frames, {result['poses']} poses, {result['frames_dropped']} dropped; "
+        f"frame-to-pose p50 {result['frame_to_pose_ms_p50']:.1f} ms, "
+        f"p99 {result['frame_to_pose_ms_p99']:.1f} ms, max {result['frame_to_pose_ms_max']:.1f} ms; "
+        f"brakes {len(result['brakes'])} {result['brakes']}"
+    )
+    emit(result, args.json, table)
     return 0

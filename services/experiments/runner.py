@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from services.launcher import ProcessGroup, start_stack
+from services.planner.policy import planner_profile
 from services.robot.bench import free_port
 from shared.bus import AliveSet, Bus, Received, open_session, read_record
 from shared.keys import Topic
@@ -340,6 +341,9 @@ def summarize(spec: Spec, record: Record, wall_s: float, mission_id: str) -> dic
         "terrain": spec.terrain,
         "seed": spec.seed,
         "profile": spec.profile,
+        # The planner the service ran (the paper's system profile runs our governed table by default;
+        # services/planner/policy.py planner_profile), named so no figure is mislabelled as the paper's.
+        "planner": planner_profile(None, spec.profile),
         "localization": spec.localization,
         "goals": goals,
         "rmse_m": math.sqrt(sum(e * e for e in errors) / len(errors)) if errors else None,

@@ -170,7 +170,12 @@ class StereoParams:
 # 752 x 480 stereo pair), 4 levels (a ground robot's frame-to-frame scale change is far below 1.2^3) and no
 # FAST-7 fall-back, which costs about 16 ms a frame at 640 x 480. Measured against the reference (the
 # defaults, ORB-SLAM3's KITTI settings) with ``goalreach bench stereo --sweep``; see the localization README.
-CAMERA_PARAMS = StereoParams(n_features=1200, n_levels=4, fast_threshold_min=0)
+# Points used up to 40 baselines (12 m for the 0.30 m rig), ORB-SLAM's close-point threshold (ThDepth 35-40
+# in its stereo settings) instead of the 60 measured for KITTI's 0.54 m baseline: beyond it a 0.2 px
+# disparity error is more than 0.3 m of depth. Replaying the first 160 s of the asphalt field run through
+# the renderer, the end error fell from 0.106 to 0.074 m in the asphalt world and from 0.066 to 0.047 m in the
+# soft-soil world (localization README).
+CAMERA_PARAMS = StereoParams(n_features=1200, n_levels=4, fast_threshold_min=0, max_depth_baselines=40.0)
 
 
 @dataclass(frozen=True)

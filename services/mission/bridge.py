@@ -64,6 +64,7 @@ from services.mission.settings import MissionSettings
 from shared.bus import AliveSet, Bus, Received
 from shared.keys import Topic
 from shared.messages import (
+    CAMERA_FAULTS,
     POSE_FAULTS,
     WHEEL_FAULTS,
     Fault,
@@ -498,7 +499,9 @@ class Bridge:
             return ("localization",)
         if kind in WHEEL_FAULTS:
             return ("robot",)
-        return ("localization", "robot")
+        if kind in CAMERA_FAULTS:
+            return ("camera",)
+        return ("localization", "robot", "camera")
 
     # -- reads -------------------------------------------------------------------------------------
 

@@ -44,6 +44,9 @@ END_STATES = ("awaiting_ack", "completed", "cancelled", "rejected", "failed")
 # A fault armed on arrival at the last goal acts after the mission completed: follow it this long (robot s).
 WATCH_AFTER_COMPLETE_S = 10.0
 STACK = ("robot", "localization", "planner", "actuator", "supervisor", "mission")
+# Measured: the whole stack with the camera and stereo localization keeps the camera's 20 Hz in real time on
+# this 2-core machine (README "Vision in the loop", `goalreach experiment realtime`).
+DEMO_LOCALIZATION = "stereo"
 STALL_S = 15.0  # wall seconds without new robot time before the demo says so
 
 
@@ -70,6 +73,12 @@ def register(commands: Any, groups: dict[str, Any]) -> None:
         help="inject on arrival at this goal (1-based, as the paper counts; default: the last, the paper's)",
     )
     p.add_argument("--seed", type=int, help="simulation seed")
+    p.add_argument(
+        "--localization",
+        choices=["stereo", "standin"],
+        default=DEMO_LOCALIZATION,
+        help=f"pose source: stereo (camera + visual odometry) or standin (default {DEMO_LOCALIZATION})",
+    )
     p.add_argument("--out", type=Path, help="folder for the logs and the database (default runs/demo-<time>)")
     p.add_argument("--timeout-s", type=float, default=1800.0, help="give up after this many wall seconds")
     p.add_argument("--exit-at-end", action="store_true", help="stop the stack once the results are printed")
@@ -98,7 +107,11 @@ def _demo(args: argparse.Namespace) -> int:
     try:
         settings = Settings.from_env(os.environ)
         clock: dict[str, object] = {"mode": "lockstep" if args.lockstep else "realtime", "speed": args.speed}
-        updates: dict[str, object] = {"clock": clock, "terrain": args.terrain or args.sequence}
+        updates: dict[str, object] = {
+            "clock": clock,
+            "terrain": args.terrain or args.sequence,
+            "localization": args.localization,
+        }
         if args.seed is not None:
             updates["seed"] = args.seed
         endpoint = f"tcp/127.0.0.1:{_free_port()}"
@@ -119,6 +132,10 @@ def _demo(args: argparse.Namespace) -> int:
         return 2
     out = args.out or Path("runs") / f"demo-{datetime.now().strftime('%Y%m%d-%H%M%S')}"
     out.mkdir(parents=True, exist_ok=True)
+    # The demo's own latch store: a fresh demo starts unlatched, a restarted supervisor within it does not.
+    settings = settings.with_updates(state_dir=str(out / "state"))
+    if args.localization == "standin":
+        services = [s for s in services if s != "camera"]
     token = os.environ.get("GOALREACH_API_TOKEN") or secrets.token_urlsafe(18)
     base = f"http://127.0.0.1:{port}"
     api = Api(base, token)

@@ -16,7 +16,13 @@ from shared.messages import WHEEL_FAULTS, FailurePolicy, FaultKind, GoalSpec, Mo
 
 # Kinds whose ``magnitude`` means something (m, rad or s; see shared.messages.FaultKind).
 MAGNITUDE_KINDS = frozenset(
-    {FaultKind.POSE_JUMP, FaultKind.HEADING_JUMP, FaultKind.POSE_NOISE, FaultKind.POSE_DELAY}
+    {
+        FaultKind.POSE_JUMP,
+        FaultKind.HEADING_JUMP,
+        FaultKind.POSE_NOISE,
+        FaultKind.POSE_DELAY,
+        FaultKind.CAMERA_OCCLUSION,  # the covered fraction of the image
+    }
 )
 MAX_FAULTS_PER_MISSION = 16
 

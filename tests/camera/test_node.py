@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 
@@ -88,10 +90,23 @@ def test_raw_subscriber_drops_oversized_and_malformed_payloads(router, make_bus)
         pytest.fail("the subscriber never received a frame")
     while got.get(0.3) is not None:
         pass
-    pub.put(frames.encode(meta.model_copy(update={"width_px": 80, "height_px": 40}), big, big), 0.5)
-    pub.put(b"GRS1garbage", 0.5)
-    pub.put(frames.encode(meta, img, img), 0.5)
-    item = got.get(10.0)
-    assert item is not None and np.array_equal(item[1], img), "only the good frame arrives"
-    assert got.get(0.5) is None
-    assert bus.stats.oversize.get("stereo") == 1 and bus.stats.malformed.get("stereo") == 1
+    # Stereo frames are a stream that drops under congestion, so each bad payload is sent until the
+    # subscriber has counted one (bounded), then good frames until one lands.
+    oversized = frames.encode(meta.model_copy(update={"width_px": 80, "height_px": 40}), big, big)
+    deadline = time.monotonic() + 10.0
+    def counted() -> bool:
+        return bool(bus.stats.oversize.get("stereo") and bus.stats.malformed.get("stereo"))
+
+    while time.monotonic() < deadline and not counted():
+        pub.put(oversized, 0.5)
+        pub.put(b"GRS1garbage", 0.5)
+        time.sleep(0.05)
+    assert bus.stats.oversize.get("stereo", 0) >= 1 and bus.stats.malformed.get("stereo", 0) >= 1
+    for _ in range(100):
+        pub.put(frames.encode(meta, img, img), 0.5)
+        item = got.get(0.1)
+        if item is not None:
+            break
+    assert item is not None and np.array_equal(item[1], img), "only good frames arrive"
+    while (more := got.get(0.3)) is not None:
+        assert more[1].shape == img.shape, "an oversized or malformed payload was delivered"

@@ -56,5 +56,5 @@ def test_compose_keeps_the_latch_and_requires_the_token() -> None:
     state = sup["environment"]["GOALREACH_STATE_DIR"]
     assert any(v.endswith(":" + state) for v in sup["volumes"]), "the latch must outlive the container"
     token = services["mission"]["environment"]["GOALREACH_API_TOKEN"]
-    assert token.startswith("${GOALREACH_API_TOKEN:?"), "no default API token: compose must refuse without one"
+    assert token.startswith("${GOALREACH_API_TOKEN:?"), "no default token: compose must refuse without one"
     assert services["localization"]["environment"]["GOALREACH_LOCALIZATION"] == "stereo"

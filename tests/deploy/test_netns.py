@@ -11,74 +11,25 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import subprocess
 import sys
 
 import pytest
 
+from services.experiments.netns import in_ns, why_no_netns
+from services.experiments.netns import star as netns_star
 from services.launcher import ProcessGroup
 
 pytestmark = pytest.mark.integration
 
 
-def _ip(*args: str) -> None:
-    subprocess.run(["ip", *args], check=True, capture_output=True, timeout=10)
-
-
-def _can_netns() -> str | None:
-    if shutil.which("ip") is None:
-        return "iproute2 (ip) is not installed"
-    if os.geteuid() != 0:
-        return "network namespaces need root"
-    probe = f"grprobe{os.getpid()}"
-    try:
-        _ip("netns", "add", probe)
-        _ip("netns", "del", probe)
-    except (subprocess.CalledProcessError, OSError) as exc:
-        return f"cannot create network namespaces here: {exc}"
-    return None
-
-
 @pytest.fixture
 def star():
-    reason = _can_netns()
+    reason = why_no_netns()
     if reason:
         pytest.skip(reason)
-    tag = f"{os.getpid() % 10000}"
-    ns = {k: f"gr{tag}{k}" for k in "abc"}
-    try:
-        for name in ns.values():
-            _ip("netns", "add", name)
-            _ip("-n", name, "link", "set", "lo", "up")
-        for leaf, subnet in (("b", 1), ("c", 2)):
-            a_if, leaf_if = f"gr{tag}a{leaf}", f"gr{tag}{leaf}a"
-            _ip(
-                "link",
-                "add",
-                a_if,
-                "netns",
-                ns["a"],
-                "type",
-                "veth",
-                "peer",
-                "name",
-                leaf_if,
-                "netns",
-                ns[leaf],
-            )
-            _ip("-n", ns["a"], "addr", "add", f"10.91.{subnet}.1/24", "dev", a_if)
-            _ip("-n", ns[leaf], "addr", "add", f"10.91.{subnet}.2/24", "dev", leaf_if)
-            _ip("-n", ns["a"], "link", "set", a_if, "up")
-            _ip("-n", ns[leaf], "link", "set", leaf_if, "up")
-        yield ns
-    finally:
-        for name in ns.values():
-            subprocess.run(["ip", "netns", "del", name], capture_output=True, timeout=10)
-
-
-def in_ns(ns: str, *argv: str) -> list[str]:
-    return ["ip", "netns", "exec", ns, *argv]
+    with netns_star(2) as s:
+        yield {"a": s.hub, "b": s.leaves[0], "c": s.leaves[1]}
 
 
 def test_robot_and_controller_on_different_hosts_through_a_router(star) -> None:

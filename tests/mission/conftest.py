@@ -24,7 +24,7 @@ import pytest
 from services.launcher import ProcessGroup, endpoint_host_port, module_exists, service_argv, wait_port
 from services.robot.bench import free_port
 from shared.bus import AliveSet, Bus, Inbox, open_session
-from shared.keys import Topic
+from shared.keys import Topic, alive_key
 from shared.messages import Clock, Command, GoalEvent, Point, Pose, Reference, SupervisorState, Truth
 from shared.settings import BusSettings
 from tests.conftest import settings_for
@@ -195,6 +195,10 @@ class FakeRobot:
         self.actuator_bus.subscribe(Topic.COMMAND, self._on_command)
         for bus in (self.robot_bus, self.planner_bus, self.actuator_bus):
             bus.declare_alive()
+        # The fake robot stands in for the camera too, so camera faults have a target on the bus.
+        self._camera_token = self.robot_bus.session.liveliness().declare_token(
+            alive_key(self.robot_bus.robot_id, "camera")
+        )
         self._threads = [
             threading.Thread(target=self._robot_loop, daemon=True),
             threading.Thread(target=self._planner_loop, daemon=True),

@@ -161,3 +161,30 @@ def test_the_latch_survives_a_restart_of_the_supervisor_process(
                 restored = s
     assert restored is not None and restored.latched and restored.mission_id == "m"
     assert not math.isnan(restored.rho)
+
+
+def test_the_published_safety_circle_centre_is_the_cores(local_bus: Bus) -> None:
+    """Issue 12: the state carries the segment's centre (the midpoint of start and goal), not (0, 0)."""
+    node = SupervisorNode(local_bus, Settings(), Supervisor(P))
+    states = Inbox()
+    local_bus.subscribe(Topic.SUPERVISOR, states.push)
+    pose, ref, clock = (local_bus.publisher(t) for t in (Topic.POSE, Topic.REFERENCE, Topic.CLOCK))
+    clock.put(Clock(stamp_s=0.05, seq=1, epoch=5))
+    pose.put(Pose(stamp_s=0.05, x_m=2.0, y_m=4.0, theta_rad=0.0))
+    ref.put(Reference(stamp_s=0.05, v_mps=0.0, omega_radps=0.0))
+    time.sleep(0.1)
+    local_bus.publisher(Topic.MISSION_GOAL).put(
+        MissionGoal(stamp_s=0.05, mission_id="c", goals=[GoalSpec(x=10.0, y=0.0)])
+    )
+    time.sleep(0.1)
+    for k in (2, 3):
+        t = round(k * P.T_s, 6)
+        clock.put(Clock(stamp_s=t, seq=k, epoch=5))
+        pose.put(Pose(stamp_s=t, x_m=2.0, y_m=4.0, theta_rad=0.0))
+        ref.put(Reference(stamp_s=t, v_mps=0.0, omega_radps=0.0, mission_id="c", goal_index=0))
+    got = [s for s in drain(states, SupervisorState) if s.mission_id == "c" and s.goal_index == 0]
+    assert got, "states of the mission"
+    last = got[-1]
+    assert (last.circle_x_m, last.circle_y_m) == pytest.approx((6.0, 2.0))
+    assert last.O_m == pytest.approx(P.zeta_m + math.hypot(8.0, 4.0) / 2)
+    assert node.core.segment is not None and node.core.segment.center == pytest.approx((6.0, 2.0))
