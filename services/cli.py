@@ -174,9 +174,30 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+# Options whose value may start with a minus sign: a goal list such as "-3,6;3,9" (the paper's first goal)
+# would otherwise be taken for an option by argparse.
+SIGNED_VALUE_OPTIONS = frozenset({"--goals"})
+
+
+def join_signed_values(argv: list[str]) -> list[str]:
+    """``["--goals", "-3,6;3,9"]`` -> ``["--goals=-3,6;3,9"]``, so every form a user types parses."""
+    out: list[str] = []
+    i = 0
+    while i < len(argv):
+        arg = argv[i]
+        nxt = argv[i + 1] if i + 1 < len(argv) else None
+        if arg in SIGNED_VALUE_OPTIONS and nxt is not None and nxt.startswith("-") and nxt[1:2].isdigit():
+            out.append(f"{arg}={nxt}")
+            i += 2
+            continue
+        out.append(arg)
+        i += 1
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = parser.parse_args(join_signed_values(list(sys.argv[1:] if argv is None else argv)))
     if not logging.getLogger().handlers:
         logging.basicConfig(
             level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr

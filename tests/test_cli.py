@@ -1,0 +1,26 @@
+"""The top-level command line: goal lists that start with a minus sign parse in every form."""
+
+from __future__ import annotations
+
+import pytest
+
+from services.cli import build_parser, join_signed_values
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["experiment", "run", "--goals", "-3,6;3,9"],
+        ["experiment", "run", "--goals=-3,6;3,9"],
+        ["experiment", "run", "--goals", "-3.5,6"],
+    ],
+)
+def test_goal_lists_with_a_leading_minus_parse(argv: list[str]) -> None:
+    args = build_parser().parse_args(join_signed_values(argv))
+    assert args.goals.startswith("-3")
+
+
+def test_other_arguments_are_left_alone() -> None:
+    argv = ["experiment", "run", "--goals", "1,2", "--seed", "3", "--fault-magnitude", "-0.5"]
+    assert join_signed_values(argv) == argv
+    assert join_signed_values(["--goals"]) == ["--goals"]
