@@ -7,9 +7,13 @@ The target service (the localization for pose faults, the robot for wheel faults
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
+from typing import Literal, Protocol
 
-from shared.messages import Fault, FaultKind
+from shared.messages import Fault, FaultEvent, FaultKind, GoalEvent, GoalStatus, Message
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -92,3 +96,50 @@ class FaultSchedule:
 
     def of_kind(self, kind: FaultKind) -> list[ActiveFault]:
         return [a for a in self.active if a.fault.kind == kind]
+
+
+class EventPublisher(Protocol):
+    def put(self, msg: FaultEvent) -> None: ...
+
+
+class FaultReporter:
+    """A target service's fault schedule plus its reports on ``fault_event``: arms the faults addressed to
+    it, counts reached goals for ``at_goal`` triggers, applies and clears them in robot time, and publishes
+    armed / applied / cleared for each (the camera's and the localization's shared plumbing)."""
+
+    def __init__(self, publisher: EventPublisher, kinds: frozenset[FaultKind], service: str) -> None:
+        self.schedule = FaultSchedule(kinds)
+        self._pub = publisher
+        self.service = service
+
+    @property
+    def active(self) -> list[ActiveFault]:
+        return self.schedule.active
+
+    def take(self, msg: Message) -> bool:
+        """Handle a fault or a goal event (True); anything else is not for the reporter (False)."""
+        if isinstance(msg, Fault):
+            if self.schedule.add(msg):
+                self.report(msg, "armed", msg.stamp_s)
+            return True
+        if isinstance(msg, GoalEvent):
+            if msg.status == GoalStatus.REACHED and not msg.is_safe_site:
+                self.schedule.goal_reached(msg.goal_index, msg.mission_id)
+            return True
+        return False
+
+    def update(self, stamp_s: float) -> None:
+        """Apply and clear what is due at robot time ``stamp_s``, reporting each change."""
+        applied, cleared = self.schedule.update(stamp_s)
+        for entry in applied:
+            log.warning("%s fault %s applied at %.2f s", self.service, entry.fault.kind.value, stamp_s)
+            self.report(entry.fault, "applied", stamp_s)
+        for entry in cleared:
+            self.report(entry.fault, "cleared", stamp_s)
+
+    def report(self, fault: Fault, action: Literal["armed", "applied", "cleared"], stamp_s: float) -> None:
+        self._pub.put(
+            FaultEvent(
+                stamp_s=stamp_s, fault_id=fault.fault_id, kind=fault.kind, action=action, service=self.service
+            )
+        )

@@ -24,9 +24,9 @@ import threading
 
 from services.camera.core import StereoCamera
 from shared.bus import Bus, CallbackGate, Received
-from shared.faults import FaultSchedule
+from shared.faults import FaultReporter
 from shared.keys import Topic
-from shared.messages import CAMERA_FAULTS, Fault, FaultEvent, GoalEvent, GoalStatus, Truth
+from shared.messages import CAMERA_FAULTS, Truth
 from shared.rawbus import raw_publisher
 from shared.settings import Settings
 
@@ -38,12 +38,11 @@ class CameraNode:
         self.bus = bus
         self.settings = settings
         self.camera = camera
-        self.faults = FaultSchedule(CAMERA_FAULTS)
+        self.faults = FaultReporter(bus.publisher(Topic.FAULT_EVENT), CAMERA_FAULTS, "camera")
         self.frames = 0
         self.errors = 0
         self._gate = CallbackGate(on_error=self._on_error)
         self._pub_frame = raw_publisher(bus, Topic.STEREO)
-        self._pub_event = bus.publisher(Topic.FAULT_EVENT)
         for topic in (Topic.TRUTH, Topic.FAULT, Topic.GOAL_EVENT):
             bus.subscribe(topic, self._gate.wrap(self.handle))
         bus.declare_alive()
@@ -52,26 +51,11 @@ class CameraNode:
         msg = item.msg
         if isinstance(msg, Truth):
             self._frame(msg)
-        elif isinstance(msg, Fault):
-            if self.faults.add(msg):
-                self._event(msg, "armed", msg.stamp_s)
-        elif isinstance(msg, GoalEvent) and msg.status == GoalStatus.REACHED and not msg.is_safe_site:
-            self.faults.goal_reached(msg.goal_index, msg.mission_id)
-
-    def _event(self, fault: Fault, action: str, stamp_s: float) -> None:
-        self._pub_event.put(
-            FaultEvent(
-                stamp_s=stamp_s, fault_id=fault.fault_id, kind=fault.kind, action=action, service="camera"
-            )
-        )
+        else:
+            self.faults.take(msg)
 
     def _frame(self, truth: Truth) -> None:
-        applied, cleared = self.faults.update(truth.stamp_s)
-        for entry in applied:
-            log.warning("camera fault %s applied at %.2f s", entry.fault.kind.value, truth.stamp_s)
-            self._event(entry.fault, "applied", truth.stamp_s)
-        for entry in cleared:
-            self._event(entry.fault, "cleared", truth.stamp_s)
+        self.faults.update(truth.stamp_s)
         payload = self.camera.frame(
             truth.stamp_s, truth.seq, truth.x_m, truth.y_m, truth.theta_rad, self.faults.active, truth.epoch
         )

@@ -33,16 +33,12 @@ import numpy as np
 from services.localization.core import PoseEstimate, PoseStandin
 from services.localization.vision import VisionLocalizer
 from shared.bus import Bus, CallbackGate, Received
-from shared.faults import FaultSchedule
+from shared.faults import FaultReporter
 from shared.frames import StereoFrameMeta, max_frame_bytes
 from shared.frames import decode as decode_frame
 from shared.keys import Topic
 from shared.messages import (
     POSE_FAULTS,
-    Fault,
-    FaultEvent,
-    GoalEvent,
-    GoalStatus,
     Pose,
     TrackingState,
     Truth,
@@ -76,7 +72,7 @@ class LocalizationNode:
         self.make_vision = make_vision
         self.source = "standin" if standin is not None else "stereo"
         self.seed = settings.seed
-        self.faults = FaultSchedule(POSE_FAULTS)
+        self.faults = FaultReporter(bus.publisher(Topic.FAULT_EVENT), POSE_FAULTS, "localization")
         self.clock = StampGuard(max_rate_for(settings.clock.mode, settings.clock.speed))
         self.frames_rejected = 0
         self.errors = 0
@@ -84,7 +80,6 @@ class LocalizationNode:
         self._last_pose: Pose | None = None
         self._gate = CallbackGate(on_error=self._on_error)
         self._pub_pose = bus.publisher(Topic.POSE)
-        self._pub_event = bus.publisher(Topic.FAULT_EVENT)
         for topic in (Topic.FAULT, Topic.GOAL_EVENT):
             bus.subscribe(topic, self._gate.wrap(self.handle))
         if self.source == "standin":
@@ -134,41 +129,19 @@ class LocalizationNode:
         if isinstance(msg, Truth):
             if self._time_ok(msg.stamp_s, msg.epoch):
                 self._frame(msg)
-        elif isinstance(msg, Fault):
-            if self.faults.add(msg):
-                self._event(msg, "armed", msg.stamp_s)
-        elif isinstance(msg, GoalEvent) and msg.status == GoalStatus.REACHED and not msg.is_safe_site:
-            self.faults.goal_reached(msg.goal_index, msg.mission_id)
-
-    def _event(self, fault: Fault, action: str, stamp_s: float) -> None:
-        self._pub_event.put(
-            FaultEvent(
-                stamp_s=stamp_s,
-                fault_id=fault.fault_id,
-                kind=fault.kind,
-                action=action,
-                service="localization",
-            )
-        )
-
-    def _update_faults(self, stamp_s: float) -> None:
-        applied, cleared = self.faults.update(stamp_s)
-        for entry in applied:
-            log.warning("pose fault %s applied at %.2f s", entry.fault.kind.value, stamp_s)
-            self._event(entry.fault, "applied", stamp_s)
-        for entry in cleared:
-            self._event(entry.fault, "cleared", stamp_s)
+        else:
+            self.faults.take(msg)
 
     def _frame(self, truth: Truth) -> None:
         assert self.standin is not None
-        self._update_faults(truth.stamp_s)
+        self.faults.update(truth.stamp_s)
         est = self.standin.process(truth.stamp_s, truth.x_m, truth.y_m, truth.theta_rad, self.faults.active)
         self._publish(truth.stamp_s, truth.seq, est)
 
     def _stereo_frame(self, meta: StereoFrameMeta, left: np.ndarray, right: np.ndarray) -> None:
         if self.vision is None or not self._time_ok(meta.stamp_s, meta.epoch):
             return
-        self._update_faults(meta.stamp_s)
+        self.faults.update(meta.stamp_s)
         est = self.vision.process(meta, left, right, self.faults.active)
         self._publish(meta.stamp_s, meta.seq, est)
 

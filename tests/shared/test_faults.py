@@ -60,3 +60,30 @@ def test_goal_triggers_count_only_goals_reached_after_arming_or_of_their_mission
     assert s.update(0.2)[0] == []
     s.goal_reached(1, "m2")
     assert [a.fault.fault_id for a in s.update(0.3)[0]] == ["scoped"]
+
+
+def test_reporter_arms_applies_and_clears_with_events() -> None:
+    from shared.faults import FaultReporter
+    from shared.messages import FaultEvent, GoalEvent, Point
+
+    sent: list[FaultEvent] = []
+
+    class Collect:
+        def put(self, msg: FaultEvent) -> None:
+            sent.append(msg)
+
+    rep = FaultReporter(Collect(), POSE_FAULTS, "localization")
+    at_goal = FaultTrigger(type="at_goal", goal_index=0)
+    jump = Fault(stamp_s=0.0, fault_id="j", kind="pose_jump", duration_s=0.1, trigger=at_goal)
+    assert rep.take(jump) and rep.take(Fault(stamp_s=0.0, fault_id="w", kind="wheel_stuck", wheel=1))
+    assert not rep.take(Point(x=0, y=0))  # type: ignore[arg-type]  # not a fault or goal event
+    rep.update(1.0)
+    assert rep.active == [], "at_goal: nothing before the goal"
+    rep.take(GoalEvent(stamp_s=2.0, goal_index=0, goal=Point(x=1, y=1), final=Point(x=1, y=1), error_m=0.0))
+    rep.update(2.05)
+    rep.update(2.2)
+    assert [(e.fault_id, e.action, e.service) for e in sent] == [
+        ("j", "armed", "localization"),
+        ("j", "applied", "localization"),
+        ("j", "cleared", "localization"),
+    ], "a wheel fault is not the localization's"
