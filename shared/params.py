@@ -208,6 +208,13 @@ class SupervisorParams(_Group):
     # The safe return re-approaches the site this many times when the robot rests outside d_s (or its
     # budget runs out), then brakes and latches ``safe_return_failed``.
     safe_return_attempts: int = Field(3, ge=1, le=100)
+    # decision (issue 14): the actuator applies a supervisor command for this many periods T_s of robot
+    # time after its stamp; older, it brakes with the bounded deceleration (README "Fail safe"). One
+    # missed frame is jitter, three are a supervisor that is gone. The bound also caps the pose-to-command
+    # delay the links may add: a command crosses the compute links five times (README "Impaired links"),
+    # so links with more than about 25 ms one way need a larger bound, at the price of driving longer on
+    # an old command (at 1 m/s, 5 cm per period). Sized per deployment in a profile, not in code.
+    command_fresh_periods: int = Field(3, ge=1, le=20)
 
 
 class CollectionParams(_Group):

@@ -35,9 +35,6 @@ from shared.messages import Mode
 from shared.params import SupervisorParams
 
 SLACK_TOL = 1e-9
-# Stale after this many supervisor periods without a command: one missed frame is jitter, three are a
-# supervisor that is gone (decision; README "Fail safe").
-STALE_PERIODS = 3
 
 
 class GuardStatus(StrEnum):
@@ -84,7 +81,7 @@ class CommandGuard:
         self.T_s = params.T_s
         self.a_v = params.a_v_b_mps2
         self.a_w = params.a_omega_b_radps2
-        self.timeout_s = STALE_PERIODS * params.T_s if timeout_s is None else timeout_s
+        self.timeout_s = params.command_fresh_periods * params.T_s if timeout_s is None else timeout_s
         self.ahead_s = params.T_s if ahead_s is None else ahead_s
         self.rejected_future = 0
         self.rejected_old = 0

@@ -101,3 +101,13 @@ def test_reset_forgets_the_command() -> None:
     g.at(100.0)
     g.reset()
     assert g.at(0.0).status == GuardStatus.IDLE
+
+
+@pytest.mark.parametrize("periods", [3, 5])
+def test_the_freshness_bound_is_the_profile_parameter(periods: int) -> None:
+    """``command_fresh_periods`` sizes the bound (links that add delay need more), nothing else does."""
+    g = CommandGuard(SupervisorParams(command_fresh_periods=periods))
+    assert g.timeout_s == pytest.approx(periods * P.T_s)
+    g.offer(cmd(0.0, 0.2))
+    assert g.at(periods * P.T_s - DT).status == GuardStatus.FRESH
+    assert g.at(periods * P.T_s + DT).status == GuardStatus.STALE, "one wheel state past it: braking"
