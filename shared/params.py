@@ -211,9 +211,10 @@ class SupervisorParams(_Group):
     # decision (issue 14): the actuator applies a supervisor command for this many periods T_s of robot
     # time after its stamp; older, it brakes with the bounded deceleration (README "Fail safe"). One
     # missed frame is jitter, three are a supervisor that is gone. The bound also caps the pose-to-command
-    # delay the links may add: a command crosses the compute links five times (README "Impaired links"),
-    # so links with more than about 25 ms one way need a larger bound, at the price of driving longer on
-    # an old command (at 1 m/s, 5 cm per period). Sized per deployment in a profile, not in code.
+    # delay the links may add: from the robot's stamp to the actuator a frame crosses the compute links
+    # six times (README "Impaired links"), so links slower than about 20 ms one way need a larger bound, at
+    # the price of driving longer on an old command (at 1 m/s, 5 cm per period). Sized per deployment in a
+    # profile, not in code.
     command_fresh_periods: int = Field(3, ge=1, le=20)
 
 
