@@ -93,6 +93,7 @@ class ActuatorNode:
         self._parked: WheelState | None = None
         self._parked_until = 0.0
         self._fresh_before = True
+        self._counting_ticks = False  # run() with max_ticks: wake it at every answered tick
         self._pub_cmd = bus.publisher(Topic.WHEEL_CMD)
         self._pub_telemetry = bus.publisher(Topic.TELEMETRY)
         bus.subscribe(Topic.COMMAND, self._gate.wrap(self.handle))
@@ -198,7 +199,10 @@ class ActuatorNode:
             self.core.hold()
         out = self.core.step(state.wheel_speed_mps)
         self._publish(state, out)
-        self._lock.notify()  # run() may be counting ticks
+        if self._counting_ticks:
+            # Only a run() that counts ticks needs waking: waking it at every 100 Hz tick is a thread
+            # switch and a GIL hand-off per tick for nothing (py-spy showed it in a fleet run's samples).
+            self._lock.notify()
 
     def _on_error(self, item: Received, exc: Exception) -> None:
         """The core raised: answer a wheel state with neutral drives (the hydrostatic drive holds), so the
@@ -245,6 +249,7 @@ class ActuatorNode:
     def run(self, stop: threading.Event, max_ticks: int | None = None) -> ActuatorNodeStats:
         """Enforce the lockstep wait's timeout until ``stop`` is set (or ``max_ticks`` were answered)."""
         with self._lock:
+            self._counting_ticks = max_ticks is not None
             try:
                 while not stop.is_set() and (max_ticks is None or self.stats.ticks < max_ticks):
                     wait_s = 0.2
