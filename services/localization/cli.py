@@ -32,8 +32,10 @@ PROGRESS_EVERY = 10
 
 def register(commands: Any, groups: dict[str, Any]) -> None:
     from services.localization.slam_cli import register as register_slam
+    from services.localization.slam_turns import register as register_turns
 
     register_slam(groups)
+    register_turns(groups)
     p = groups["eval"].add_parser(
         "stereo", help="stereo visual odometry on a KITTI-format excerpt: ATE, RPE, tracking, timing"
     )
