@@ -9,7 +9,10 @@ its last command forever. Rules, evaluated at every wheel state (robot time ``t`
 | no command ever (or since a robot restart) | hold still: v = omega = 0, no barrier |
 | the latest command is older than ``timeout_s`` (stale) | bounded deceleration to 0 from what was applied |
 | a fresh command in Run, Warning or Safe-return | the command as it is |
-| a fresh command in Brake | the command, never faster than before, never slowing beyond the bound |
+| a fresh command in Brake | the command, never faster than before, never slowing beyond the bound (*) |
+| the robot's watchdog tripped (the node's rule) | forget what was applied: hold still until a new command |
+
+(*) A Brake command above what is applied does not hold the applied value: the bounded deceleration goes on.
 
 The bounded deceleration is the supervisor's own profile (a_v^b, a_omega^b of table 11) in continuous robot
 time, with one T_s of slack so that the supervisor's staircase (one step of a T_s per evaluation) passes
@@ -17,6 +20,12 @@ unchanged. So a fault-free run applies exactly what the supervisor commands, a r
 first command is a Brake at zero speed cannot stop the 6000 kg robot harder than the profile, and a restarted
 actuator (nothing applied yet) cannot drive a robot the watchdog had stopped with a Brake command that is
 still ramping down.
+
+When the robot's watchdog has stopped the drives (no applied wheel command for 0.2 s of robot time: the
+wheel-state stream was cut, say by a router restart, or this process stalled), what the guard last applied
+is no longer the robot's motion, and a bounded brake from it would drive the stopped robot back up: the node
+calls :meth:`CommandGuard.reset` on such a wheel state (found by the four-host router-restart measurement,
+README "Across hosts, measured").
 
 When the supervisor's liveliness token leaves (a killed process is noticed as soon as its link closes) the
 node calls :meth:`CommandGuard.expire`: the brake starts at the next wheel state instead of after the timeout.
@@ -64,11 +73,18 @@ class Applied:
 
 
 def _toward_zero(prev: float, target: float, floor: float) -> float:
-    """Magnitude-limited step: keep ``prev``'s sign, never above |prev|, never below the brake floor."""
+    """Magnitude-limited step: keep ``prev``'s sign, never above |prev|, never below the brake floor.
+
+    A Brake target above what is applied (the actuator had been braking on its own, e.g. while the
+    supervisor was cut off, and the supervisor's staircase starts again from the command it last sent) is
+    not held at |prev|: the ramp goes on down the floor, so a robot that was braking keeps braking.
+    """
     if prev == 0.0:
         return 0.0
     same_sign = target != 0.0 and math.copysign(1.0, target) == math.copysign(1.0, prev)
     aim = abs(target) if same_sign else 0.0
+    if aim > abs(prev):
+        aim = 0.0
     return math.copysign(min(abs(prev), max(aim, floor)), prev)
 
 

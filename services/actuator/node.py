@@ -67,6 +67,7 @@ class ActuatorNodeStats:
     states_rejected: int = 0  # wheel states whose stamp went backwards or far ahead
     robot_restarts: int = 0
     errors: int = 0  # core exceptions answered with neutral commands
+    watchdog_resets: int = 0  # applied commands forgotten because the robot's watchdog had tripped
 
 
 def is_frame_tick(stamp_s: float, period_s: float) -> bool:
@@ -94,6 +95,7 @@ class ActuatorNode:
         self._parked_until = 0.0
         self._fresh_before = True
         self._counting_ticks = False  # run() with max_ticks: wake it at every answered tick
+        self._watchdog_tripped = False  # the robot's flag in the last wheel state
         self._pub_cmd = bus.publisher(Topic.WHEEL_CMD)
         self._pub_telemetry = bus.publisher(Topic.TELEMETRY)
         bus.subscribe(Topic.COMMAND, self._gate.wrap(self.handle))
@@ -142,6 +144,22 @@ class ActuatorNode:
                 log.warning("robot restarted (epoch %d): law reset, command forgotten", msg.epoch)
                 self._parked = None
                 self.core.reset()
+                self.guard.reset()
+                self.command = None
+            tripped, self._watchdog_tripped = (
+                msg.watchdog_tripped and not self._watchdog_tripped,
+                msg.watchdog_tripped,
+            )
+            if tripped and self.guard.applied is not None:
+                # The robot's watchdog stopped the drives: nothing we applied reached it for 0.2 s. A brake
+                # ramping down from our last applied command would drive the stopped robot back up; hold
+                # still until a fresh command instead (guard module docstring). Once per trip: the flag
+                # stays up for a few states after our next answer.
+                self.stats.watchdog_resets += 1
+                log.warning(
+                    "the robot's watchdog stopped the drives at %.2f s: applied command forgotten",
+                    msg.stamp_s,
+                )
                 self.guard.reset()
                 self.command = None
             if self._parked is not None:

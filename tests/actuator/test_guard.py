@@ -111,3 +111,32 @@ def test_the_freshness_bound_is_the_profile_parameter(periods: int) -> None:
     g.offer(cmd(0.0, 0.2))
     assert g.at(periods * P.T_s - DT).status == GuardStatus.FRESH
     assert g.at(periods * P.T_s + DT).status == GuardStatus.STALE, "one wheel state past it: braking"
+
+
+def test_a_brake_command_above_what_is_applied_does_not_hold_it() -> None:
+    """After its own brake (the supervisor cut off), a Brake staircase that restarts from the supervisor's
+    last command is above what is applied: the ramp goes on down at the bound instead of holding there
+    (found in the four-host partition: omega held at 0.018 rad/s for 11 s after the heal)."""
+    g = CommandGuard(P)
+    g.offer(cmd(0.0, 0.2, 0.12))
+    t = 0.0
+    while t < 1.0:  # stale from 0.15 s: the actuator's own brake
+        a = g.at(t)
+        t = round(t + DT, 6)
+    assert a.status == GuardStatus.STALE and 0.0 < a.omega_radps < 0.12
+    applied = (a.v_mps, a.omega_radps)
+    v_cmd, w_cmd = 0.19, 0.117  # the supervisor's staircase from what it last sent
+    while t < 8.0:
+        if abs(t / P.T_s - round(t / P.T_s)) < 1e-6:
+            v_cmd = max(0.0, v_cmd - P.a_v_b_mps2 * P.T_s)
+            w_cmd = max(0.0, w_cmd - P.a_omega_b_radps2 * P.T_s)
+            g.offer(cmd(t, v_cmd, w_cmd, Mode.BRAKE))
+        a = g.at(t)
+        assert a.status == GuardStatus.BRAKE
+        assert a.v_mps <= applied[0] + 1e-12 and a.omega_radps <= applied[1] + 1e-12, "never speeds up"
+        if applied[1] > 0.0 and w_cmd > applied[1]:
+            assert a.omega_radps < applied[1], f"at {t}: held at {applied[1]} under a higher Brake command"
+        applied = (a.v_mps, a.omega_radps)
+        t = round(t + DT, 6)
+    # From 0.12 rad/s at 0.15 s, the bound brings omega to zero by 0.15 + 0.12 / 0.02 = 6.15 s (+ slack).
+    assert applied == (0.0, 0.0)

@@ -99,3 +99,55 @@ def test_actuator_tracks_in_realtime_mode(router, services, make_bus) -> None:
     seen, answers, summaries = drive_with_fake_supervisor(router, services, make_bus, clock)
     check_tracking(seen, answers, summaries)
     assert not any(s.lockstep for s in seen)
+
+
+def test_a_tripped_robot_watchdog_makes_the_actuator_forget_what_it_applied(router, make_bus) -> None:
+    """After a gap in the wheel states (a router restart), the first state says the robot's watchdog stopped
+    the drives: the actuator must not ramp its bounded brake down from what it applied before the gap
+    (that drove the stopped robot back up to 0.12 m/s in the four-host router restart)."""
+    from services.actuator.__main__ import ARTIFACTS
+    from services.actuator.core import ActuatorCore
+    from services.actuator.ffmap import load_maps
+    from services.actuator.node import ActuatorNode
+    from shared.bus import Received
+    from shared.messages import Mode
+    from shared.params import load_params
+
+    node = ActuatorNode(
+        make_bus(router, "actuator"), settings_for(router), ActuatorCore(load_params(), load_maps(ARTIFACTS))
+    )
+
+    def state(t: float, tripped: bool = False) -> Received:
+        return Received(
+            Topic.WHEEL_STATE,
+            "r1",
+            WheelState(
+                stamp_s=t,
+                seq=round(t * 100),
+                wheel_speed_mps=[0.1] * 4,
+                drive_pressure_pa=[0.0] * 4,
+                watchdog_tripped=tripped,
+                epoch=1,
+            ),
+        )
+
+    with node._lock:
+        node.handle(
+            Received(Topic.COMMAND, "r1", Command(stamp_s=1.0, v_mps=0.1, omega_radps=0.12, E_m=1.0, O_m=5.0))
+        )
+        for k in range(5):
+            node.handle(state(1.0 + 0.01 * k))
+        assert node.guard.applied == (0.1, 0.12)
+        # Half a second without wheel states, then the robot reports its watchdog; the supervisor brakes.
+        time.sleep(0.6)  # robot time may not run ahead of the wall clock
+        node.handle(
+            Received(
+                Topic.COMMAND,
+                "r1",
+                Command(stamp_s=1.5, v_mps=0.09, omega_radps=0.11, E_m=1.0, O_m=5.0, mode=Mode.BRAKE),
+            )
+        )
+        node.handle(state(1.5, tripped=True))
+    assert node.stats.watchdog_resets == 1
+    assert node.guard.applied in (None, (0.0, 0.0)), "nothing applied: hold still"
+    assert node.core.v_d.tolist() == [0.0] * 4, "no wheel is asked to move"
