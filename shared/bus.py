@@ -227,6 +227,8 @@ class ReplayWindow:
 TX_PRIORITY = "data"
 ZENOH_DEFAULT_TX_QUEUE = 2
 TX_QUEUE_BATCHES = 16  # Zenoh allows at most 16 (its ring buffer, RBLEN)
+# How a client redials its router after losing it (zenoh_config).
+RECONNECT_RETRY = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2.0}
 
 
 def zenoh_config(bus: BusSettings) -> zenoh.Config:
@@ -256,6 +258,13 @@ def zenoh_config(bus: BusSettings) -> zenoh.Config:
     key_size = f"transport/link/tx/queue/size/{TX_PRIORITY}"
     if json.loads(conf.get_json(key_size)) == ZENOH_DEFAULT_TX_QUEUE:
         conf.insert_json5(key_size, json.dumps(TX_QUEUE_BATCHES))
+    # A client whose router went away redials for ever (``exit_on_failure`` governs only the first
+    # connection), backing off 1, 2, 4, 4 s by default: measured across four hosts, every session came back
+    # 3.75 s after the restarted router listened. 250 ms doubling to 1 s brought them back in 0.51 s, for
+    # one attempt per second while it is away (README "Across hosts, measured"). The secure configs of
+    # ``goalreach deploy init`` write the same; a config file that sets its own retry keeps it.
+    if bus.connect and json.loads(conf.get_json("connect/retry")) is None:
+        conf.insert_json5("connect/retry", json.dumps(RECONNECT_RETRY))
     return conf
 
 

@@ -90,6 +90,20 @@ def test_zenoh_config_queues_a_burst_of_frames_unless_a_config_file_says_otherwi
     assert json.loads(mine.get_json("transport/link/tx/queue/size/data")) == 4
 
 
+def test_zenoh_config_redials_a_lost_router_quickly_unless_a_config_file_says_otherwise(tmp_path) -> None:
+    # Zenoh's default back-off (1, 2, 4 s) brought sessions back 3.75 s after a router restart.
+    conf = zenoh_config(BusSettings(mode="client", connect=["tcp/127.0.0.1:7999"]))
+    assert json.loads(conf.get_json("connect/retry")) == {
+        "period_init_ms": 250,
+        "period_max_ms": 1000,
+        "period_increase_factor": 2.0,
+    }
+    own = tmp_path / "zenoh.json5"
+    own.write_text('{"connect": {"retry": {"period_init_ms": 2000}}}')
+    mine = zenoh_config(BusSettings(mode="client", connect=["tcp/127.0.0.1:7999"], config_file=own))
+    assert json.loads(mine.get_json("connect/retry"))["period_init_ms"] == 2000
+
+
 def test_paper_profile_file_equals_the_typed_defaults() -> None:
     assert load_params("paper") == Params()
     raw = tomllib.loads((PROFILE_DIR / "paper.toml").read_text())
