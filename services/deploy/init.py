@@ -32,6 +32,7 @@ from pathlib import Path
 from typing import Any
 
 from services.deploy import acl, pki
+from shared.bus import RECONNECT_RETRY
 from shared.keys import check_id
 
 log = logging.getLogger(__name__)
@@ -117,10 +118,18 @@ def router_config(base: Path, robots: Sequence[str], listen: str) -> dict[str, A
 
 
 def client_config(base: Path, who: str, password: str) -> dict[str, Any]:
-    """One identity's Zenoh client config; goalreach's settings add mode, endpoints and scouting on top."""
+    """One identity's Zenoh client config; goalreach's settings add mode, endpoints and scouting on top
+    (``shared.bus.zenoh_config`` sets ``connect/endpoints``, ``timeout_ms`` and ``exit_on_failure``; the
+    reconnection period set here is left alone)."""
     folder = base / "identities" / who
     return {
         "mode": "client",
+        # How often the client dials its router again once the session is lost: Zenoh 1.10's client retries
+        # for ever (connect/exit_on_failure governs the first connection only), backing off 1, 2, 4, 4 s by
+        # default, which brought every session back 3.75 s after a restarted router listened again; with
+        # shared.bus's 250 ms doubling to 1 s they came back in 0.51 s (README "Across hosts, measured").
+        # Written into the file so that a deployment read by another Zenoh client behaves the same.
+        "connect": {"retry": dict(RECONNECT_RETRY)},
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
         "transport": {
             "link": _tls_link(folder, server=False),

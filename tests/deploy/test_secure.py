@@ -548,3 +548,61 @@ def test_bench_tls_measures_both_routers() -> None:
     for mode in ("plain", "secure"):
         assert 0 < r[mode]["median_ms"] <= r[mode]["p99_ms"] < 1000, r
 
+
+def test_client_configs_reconnect_to_a_restarted_router_within_the_retry_cap(deployment: Deployment) -> None:
+    """Every generated client config caps Zenoh's reconnection period at 1 s (its default backs off to 4 s),
+    and ``shared.bus.zenoh_config`` keeps it. With the router killed for 3.5 s and started again, a
+    planner's token (its session reconnecting by itself) is seen again by an observer within the cap plus a
+    TLS handshake, not after Zenoh's 4 s back-off; the planner's session is never reopened by hand."""
+    from shared.bus import RECONNECT_RETRY, zenoh_config
+
+    for path in (deployment.directory / "identities").glob("*/zenoh.json5"):
+        assert read_config(path)["connect"]["retry"] == RECONNECT_RETRY, path
+    endpoint = f"tls/127.0.0.1:{free_port()}"
+    settings = BusSettings(
+        config_file=deployment.client_config("planner", "r1"), connect=[endpoint], connect_timeout_s=10.0
+    )
+    assert json.loads(zenoh_config(settings).get_json("connect/retry")) == RECONNECT_RETRY
+    argv = ["--config", str(deployment.router_config()), "--listen", endpoint, "--log-level", "WARNING"]
+    group = ProcessGroup()
+    try:
+        router = group.start("router", service_argv("router", argv), os.environ)
+        wait_port(*endpoint_host_port(endpoint), timeout_s=15.0)
+        with ExitStack() as stack:
+            planner = stack.enter_context(open_session(settings))
+            token = planner.liveliness().declare_token("goalreach/r1/alive/planner")
+            stack.callback(token.undeclare)
+            watcher_settings = BusSettings(
+                config_file=deployment.client_config("experiments"),
+                connect=[endpoint],
+                connect_timeout_s=10.0,
+            )
+            watcher_conf = zenoh_config(watcher_settings)
+            # The watcher itself retries every 50 ms, so that it times the planner's return, not its own.
+            watcher_conf.insert_json5(
+                "connect/retry",
+                json.dumps({"period_init_ms": 50, "period_max_ms": 50, "period_increase_factor": 1}),
+            )
+            watcher = zenoh.open(watcher_conf)
+            stack.callback(watcher.close)
+            alive = AliveSet()
+            events: list[tuple[float, bool]] = []
+
+            def on_alive(_robot: str, service: str, up: bool) -> None:
+                if service == "planner":
+                    events.append((time.monotonic(), up))
+                alive.update("r1", service, up)
+
+            Bus(watcher, "r1", "experiments").watch_alive(on_alive)
+            assert alive.wait_for("r1", {"planner"}, 10.0), "the planner's token was never seen"
+            router.kill()
+            router.wait()
+            time.sleep(3.5)
+            group.start("router", service_argv("router", argv), os.environ)
+            wait_port(*endpoint_host_port(endpoint), timeout_s=15.0)
+            listening = time.monotonic()
+            assert wait_until(lambda: any(up and t >= listening - 0.2 for t, up in events), 10.0), events
+            back_s = min(t for t, up in events if up and t >= listening - 0.2) - listening
+            assert back_s < 2.5, f"the planner came back {back_s:.2f} s after the router listened again"
+    finally:
+        group.stop()

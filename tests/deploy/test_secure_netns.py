@@ -21,7 +21,6 @@ it short. Everything is deleted at the end.
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 import time
@@ -31,20 +30,14 @@ from pathlib import Path
 import pytest
 
 from services.deploy.init import init
+from services.experiments.multihost import HTTP_PORT, OPERATOR_HOST, Hosts, stack_env
 from services.experiments.netns import Star, in_ns, why_no_netns
 from services.experiments.netns import star as netns_star
-from services.launcher import ProcessGroup
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 
-ROBOT, COMPUTE, OPERATOR, INTRUDER = range(4)
-HOSTS = {
-    ROBOT: ("robot", "actuator"),
-    COMPUTE: ("localization", "planner", "supervisor"),
-    OPERATOR: ("mission",),
-}
-PORT = 7447
-HTTP_PORT = 8080
+# The three hosts and their services are services/experiments/multihost.py's; the intruder is a fourth leaf.
+OPERATOR, INTRUDER = OPERATOR_HOST, 3
 TOKEN = "netns-test-token"
 # Far beyond any real publisher's counter, so that only an intruder's message can carry it.
 INTRUDER_SEQ = 10**12
@@ -70,46 +63,15 @@ def test_mission_across_hosts_over_tls_and_an_intruder_gets_nothing_through(
 ) -> None:
     hub_addresses = [star.hub_address(i) for i in range(4)]
     dep = init(tmp_path / "deploy", ["r1"], hub_addresses)
-    group = ProcessGroup()
-    env = {
-        **os.environ,
-        "GOALREACH_LOG_LEVEL": "WARNING",
-        "GOALREACH_CLOCK": "realtime",
-        "GOALREACH_SPEED": "2.0",
-        "GOALREACH_LOCALIZATION": "standin",
-        "GOALREACH_STATE_DIR": str(tmp_path / "state"),
-        "GOALREACH_HTTP_HOST": "127.0.0.1",
-        "GOALREACH_HTTP_PORT": str(HTTP_PORT),
-        "GOALREACH_API_TOKEN": TOKEN,
-        "GOALREACH_DB_PATH": str(tmp_path / "mission.sqlite3"),
-    }
+    env = stack_env(tmp_path, speed=2.0, seed=0, terrain="asphalt", token=TOKEN, log_level="WARNING")
+    hosts = Hosts(star, dep, None, env)
     try:
-        # The generated config listens on tls/0.0.0.0:7447 and on nothing else.
-        router_argv = [
-            "-m",
-            "services.router",
-            "--config",
-            str(dep.router_config()),
-            "--log-level",
-            "WARNING",
-        ]
-        group.start("router", in_ns(star.hub, sys.executable, *router_argv), env)
-        for host, services in HOSTS.items():
-            for name in services:
-                own = {
-                    **env,
-                    "GOALREACH_ZENOH_CONNECT": f"tls/{star.hub_address(host)}:{PORT}",
-                    "GOALREACH_ZENOH_CONFIG": str(
-                        dep.client_config(name, None if name == "mission" else "r1")
-                    ),
-                }
-                group.start(
-                    name, in_ns(star.leaves[host], sys.executable, "-m", f"services.{name}"), own, None
-                )
+        hosts.start_router()
+        hosts.start_services()
         operator, intruder = star.leaves[OPERATOR], star.leaves[INTRUDER]
         observe_config = str(dep.client_config("experiments"))
         observer = subprocess.Popen(
-            agent(operator, "observe", observe_config, f"tls/{star.hub_address(OPERATOR)}:{PORT}", "40"),
+            agent(operator, "observe", observe_config, hosts.endpoint(OPERATOR), "40"),
             env=env,
             stdout=subprocess.PIPE,
             text=True,
@@ -118,7 +80,7 @@ def test_mission_across_hosts_over_tls_and_an_intruder_gets_nothing_through(
         ready = observer.stdout.readline().strip()
         assert ready == "ready", f"observer: {ready!r}"
         out = subprocess.run(
-            agent(intruder, "intrude", str(dep.directory), f"tls/{star.hub_address(INTRUDER)}:{PORT}"),
+            agent(intruder, "intrude", str(dep.directory), hosts.endpoint(INTRUDER)),
             env=env,
             capture_output=True,
             text=True,
@@ -148,7 +110,7 @@ def test_mission_across_hosts_over_tls_and_an_intruder_gets_nothing_through(
         # The measured numbers, for the README (visible with pytest -s).
         print(json.dumps({"intruder": intrusion, "observed": seen, "mission": result}))
     finally:
-        group.stop()
+        hosts.stop()
 
 
 # -- agents, run inside the namespaces ----------------------------------------------------------------
