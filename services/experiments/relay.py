@@ -291,6 +291,15 @@ class Relay:
     def alive(self) -> bool:
         return self._thread is not None and self._thread.is_alive()
 
+    def set_loss(self, loss: float) -> None:
+        """Change the UDP loss probability from now on (e.g. once the sessions are open and declared: Zenoh
+        1.10 never repeats a lost declaration, README "Zenoh over UDP")."""
+        if not 0.0 <= loss <= 1.0:
+            raise ValueError("loss is a probability in [0, 1]")
+        if loss and not self.udp:
+            raise ValueError("loss needs UDP (TCP would retransmit the lost bytes)")
+        self.loss = loss  # one float, read by the relay's loop per datagram
+
     def partition(self) -> None:
         """Stop forwarding: drop every connection, refuse new ones, discard datagrams."""
         self._call(self._partition())

@@ -121,15 +121,16 @@ def test_the_link_names_what_the_row_does() -> None:
 @pytest.mark.integration
 @pytest.mark.slow
 def test_the_compute_links_over_lossy_udp_still_carry_the_control_loop(tmp_path: Path) -> None:
-    """The stack with its compute services on Zenoh over UDP through the relay at 5 % loss: the relay drops
-    datagrams in both directions and the supervisor's commands still flow (the loop is 20 Hz; a lost frame
-    is the next frame's to make up)."""
+    """The stack with its compute services on Zenoh over UDP through the relay, 5 % loss once the sessions
+    are open: the relay drops datagrams in both directions and the supervisor's commands still flow (the
+    loop is 20 Hz; a lost frame is the next frame's to make up). The loss starts after the bring-up because
+    Zenoh 1.10 never repeats a lost declaration (README "Zenoh over UDP"): lost then, it would make this
+    test fail by chance, which is that finding, not this behaviour."""
     from services.experiments.chaos import Observer, bring_up
     from shared.bus import Bus, open_session
 
-    spec = ImpairSpec(udp=True, loss=0.05, speed=2.0, goals=1, seed=0, out_dir=tmp_path)
+    spec = ImpairSpec(udp=True, loss=0.0, speed=2.0, goals=1, seed=0, out_dir=tmp_path)
     stack = ImpairedStack(_chaos_spec(spec), "udp-loss", udp=True)
-    started = time.monotonic()
     try:
         stack.start_one("router")
         with _relay_for(stack, spec) as relay:
@@ -138,10 +139,13 @@ def test_the_compute_links_over_lossy_udp_still_carry_the_control_loop(tmp_path:
                 bus = Bus(session, stack.settings.robot_id, "impair")
                 obs = Observer(bus)
                 bring_up(stack, obs, timeout_s=30.0, body=_body(spec))
+                with obs.lock:
+                    before = len(obs.commands)
+                relay.set_loss(0.05)
 
                 def flowing() -> bool:
                     with obs.lock:
-                        return len(obs.commands) >= 60
+                        return len(obs.commands) >= before + 60
 
                 assert obs.wait(flowing, 15.0), f"{len(obs.commands)} commands heard (logs in {stack.dir})"
                 stats = relay.stats()
@@ -152,7 +156,6 @@ def test_the_compute_links_over_lossy_udp_still_carry_the_control_loop(tmp_path:
     assert stats["up"]["lost"] > 0 and stats["down"]["lost"] > 0, stats
     assert stats["up"]["chunks"] > 20 * stats["up"]["lost"] * 0.5, "about 5 % of the datagrams lost"
     assert math.isfinite(stats["up"]["delay_p50_ms"])
-    assert time.monotonic() - started < 55.0, "bounded under a minute (a lost open handshake costs 10 s)"
 
 
 class _FakeObserver:

@@ -248,3 +248,9 @@ def test_loss_on_tcp_and_bad_arguments_are_refused(echo: tuple[str, int]) -> Non
         Relay(echo, delay_ms=-1)
     with pytest.raises(SystemExit):
         main(["--listen-port", "1", "--target", "nohostport"])
+    with Relay(echo) as tcp:
+        with pytest.raises(ValueError, match="needs UDP"):
+            tcp.set_loss(0.05)
+        with pytest.raises(ValueError, match="probability"):
+            tcp.set_loss(1.5)
+        tcp.set_loss(0.0)
