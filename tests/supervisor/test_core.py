@@ -71,6 +71,9 @@ def running(goal=(10.0, 0.0), **kw) -> Sim:
 def test_guard_band_is_checked_at_start_up() -> None:
     with pytest.raises(SupervisorConfigError, match="guard band"):
         Supervisor(SupervisorParams(eps_s_m=0.02, zeta_msr_mps=0.5, T_s=0.05))
+    # zeta_msr is not enforced at run time; the pose-jump bound is, so the band must hold a whole step.
+    with pytest.raises(SupervisorConfigError, match="dp_max"):
+        Supervisor(SupervisorParams(eps_s_m=0.10, dp_max_m=0.15))
     Supervisor(P)
 
 
