@@ -10,10 +10,11 @@ Wheel order everywhere: 0 front-left, 1 front-right, 2 rear-left, 3 rear-right.
 
 from __future__ import annotations
 
+import math
 from enum import StrEnum
 from typing import Annotated, Literal, TypeVar
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from shared.keys import Topic
 
@@ -277,6 +278,25 @@ class Point(BaseModel):
     y: float = Field(ge=-WORLD_LIMIT_M, le=WORLD_LIMIT_M, description="m")
 
 
+# How close to its parking heading a robot must face at the safe site when a message names no tolerance (the
+# supervisor sends its SupervisorParams.heading_tol_rad): one constant for every message and core.
+DEFAULT_HEADING_TOL_RAD = 0.05
+
+
+class SafeSite(Point):
+    """The mission's safe site, with an optional parking heading.
+
+    ``heading_rad`` None is the paper's safe site: a position only, no turn. With a heading the robot, once
+    within d_s, turns in place to face it (within the supervisor's ``heading_tol_rad``) before the site counts
+    as reached: a robot that parks facing the way it left sees its first views again, where the SLAM can
+    close its loop (issue 11).
+    """
+
+    heading_rad: float | None = Field(
+        default=None, ge=-2.0 * math.pi, le=2.0 * math.pi, description="parking heading, rad; None: no turn"
+    )
+
+
 class FailurePolicy(StrEnum):
     """What the supervisor does after it braked during a goal (fault, safety boundary, lost process).
 
@@ -301,11 +321,19 @@ class MissionGoal(Message):
 
     mission_id: str = Field(min_length=1, max_length=64)
     goals: list[GoalSpec] = Field(min_length=1, max_length=1000)
-    safe_site: Point = Point(x=0.0, y=0.0)
+    safe_site: SafeSite = SafeSite(x=0.0, y=0.0)
     goal_tol_m: float = Field(default=DEFAULT_GOAL_TOL_M, gt=0.0, le=5.0)
     on_failure: FailurePolicy = FailurePolicy.SAFE_RETURN
     start_index: int = Field(default=0, ge=0)
     planner: PlannerChoice | None = Field(default=None, description="None: the planner service's own choice")
+
+    @field_validator("safe_site", mode="before")
+    @classmethod
+    def _plain_point(cls, value: object) -> object:
+        # A plain Point (a caller from before the heading) is a safe site without one.
+        if isinstance(value, Point) and not isinstance(value, SafeSite):
+            return {"x": value.x, "y": value.y}
+        return value
 
     @model_validator(mode="after")
     def _check_start(self) -> MissionGoal:
@@ -349,6 +377,10 @@ class ActiveGoal(Message):
     y_m: Coord = 0.0
     goal_tol_m: float = Field(default=DEFAULT_GOAL_TOL_M, gt=0.0)
     is_safe_site: bool = False
+    # The safe site's parking heading (None: no turn, the paper's behaviour): once within goal_tol_m the
+    # planner turns in place until the heading is within heading_tol_rad, then rests.
+    heading_rad: float | None = Field(default=None, ge=-2.0 * math.pi, le=2.0 * math.pi)
+    heading_tol_rad: float = Field(default=DEFAULT_HEADING_TOL_RAD, gt=0.0, le=math.pi)
     # A new approach to the same goal (the safe return's re-approach): the planner starts the goal afresh.
     attempt: int = Field(default=0, ge=0, le=1000)
     planner: PlannerChoice | None = Field(default=None, description="None: the planner service's own choice")

@@ -8,6 +8,7 @@ named profile, measured side by side with ``paper``. Values the paper does not g
 
 from __future__ import annotations
 
+import math
 import tomllib
 from pathlib import Path
 
@@ -208,6 +209,13 @@ class SupervisorParams(_Group):
     # The safe return re-approaches the site this many times when the robot rests outside d_s (or its
     # budget runs out), then brakes and latches ``safe_return_failed``.
     safe_return_attempts: int = Field(3, ge=1, le=100)
+    # decision (issue 11): a safe site with a parking heading is reached only when the pose's heading is
+    # within this of it (the heading's d_s; the supervisor sends it to the planner with the site, as it sends
+    # d_s, so the two judge "parked" alike). 0.05 rad (2.9 degrees): a tenth of the 30 degrees within which
+    # the SLAM evaluation counts a revisit as a possible loop, 50 times the stand-in's heading noise, and
+    # above the 0.0225 rad the planner's parking turn carries on while it brakes from its slowest rate
+    # (services/planner/kinematics.py, PARK_OMEGA_MIN_RADPS).
+    heading_tol_rad: float = Field(0.05, gt=0, le=math.pi)
     # decision (issue 14): the actuator applies a supervisor command for this many periods T_s of robot
     # time after its stamp; older, it brakes with the bounded deceleration (README "Fail safe"). One
     # missed frame is jitter, three are a supervisor that is gone. The bound also caps the pose-to-command

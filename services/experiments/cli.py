@@ -56,6 +56,13 @@ def _common(p: argparse.ArgumentParser) -> None:
         default="vo",
         help="with --localization stereo: vo (odometry) or slam (the SLAM back end)",
     )
+    p.add_argument(
+        "--park-heading",
+        choices=["none", "start"],
+        default="none",
+        help="the safe site's parking heading: none (the paper's: no turn; default) or start (turn in place "
+        "at the safe site to the heading the robot started with, where the SLAM can close its loop)",
+    )
     p.add_argument("--json", action="store_true")
 
 
@@ -132,6 +139,129 @@ def register(commands: Any, groups: dict[str, Any]) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_fleet)
 
+    # -- goalreach experiment multihost (issue 14, items 3 and 4; services/experiments/multihost.py) --
+    p = groups["experiment"].add_parser(
+        "multihost",
+        help="the secure stack on four network-namespace hosts: mission, tbf cap, partition, router restart, "
+        "TLS cost (root)",
+        description="Router, robot computer, compute and operator hosts in network namespaces, over TLS "
+        "with the generated identities and ACL: the paper's asphalt mission through the HTTP API, the same "
+        "with the compute link capped by tbf, a partition of the compute host, a router restart, and the TLS "
+        "cost on pose-to-command latency.",
+    )
+    p.add_argument(
+        "--parts",
+        default="mission,tbf,partition,restart,tls",
+        help="comma-separated parts to run: mission, tbf, partition, restart, tls (default: all)",
+    )
+    p.add_argument("--speed", type=float, default=2.0, help="robot seconds per wall second (default 2)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--terrain", choices=TERRAINS, default="asphalt")
+    p.add_argument("--goals", type=int, help="only the first N goals of the sequence (default: all)")
+    p.add_argument(
+        "--tbf-rates", default="1000,200", help="compute-link caps in kbit/s, comma-separated (1000,200)"
+    )
+    p.add_argument("--tbf-burst", type=int, default=4096, help="tbf bucket depth in bytes (default 4096)")
+    p.add_argument("--tbf-latency-ms", type=float, default=100.0, help="tbf queue limit in ms (default 100)")
+    p.add_argument("--partition-s", type=float, default=6.0, help="robot seconds the link is down (6)")
+    p.add_argument("--restart-down-s", type=float, default=3.0, help="wall seconds the router is dead (3)")
+    p.add_argument("--tls-rounds", type=int, default=3, help="rounds of plain and secure (default 3)")
+    p.add_argument("--tls-seconds", type=float, default=20.0, help="wall seconds measured per run (20)")
+    p.add_argument(
+        "--zenoh-retry",
+        choices=["generated", "default"],
+        default="generated",
+        help="the services' reconnection period: as deploy init writes it, or Zenoh's default (to compare)",
+    )
+    p.add_argument("--out", type=Path, default=Path("runs/multihost"), help="logs per part, result.json")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+
+    def _multihost(args: argparse.Namespace) -> int:
+        from services.experiments.multihost import cli_main
+
+        return cli_main(args)
+
+    p.set_defaults(func=_multihost)
+
+    # -- goalreach experiment impair (issue 14 item 4; services/experiments/impair.py) --
+    impair_rows = (  # the default matrix (README "The compute links behind the relay")
+        "tcp;delay=10;delay=10,jitter=20;delay=50;delay=50,profile=slow_links;bw=20000;"
+        "udp;udp,loss=0.01;udp,loss=0.05;delay=10,partition"
+    )
+    impair_epilog = """rows: ';' between rows, ',' between the items of a row; every item is optional:
+  tcp | udp           Zenoh over TCP (default) or UDP on the three compute links
+  delay=MS            one-way delay per direction (ms)
+  jitter=MS           plus a uniform draw in [0, MS) per chunk / datagram (order kept)
+  bw=B                cap of B bytes/s per direction and connection
+  loss=P              drop each datagram with probability P, seeded (udp only)
+  profile=NAME        parameter profile (shared/profiles/NAME.toml or a path), e.g. slow_links
+  speed=S goals=N seed=K fault=KIND|none   override the flags for this row
+  partition [partition_s=S]   cut the links while driving for S robot s (default 6), heal, acknowledge
+
+examples:
+  goalreach experiment impair --rows "udp;udp,loss=0.01;udp,loss=0.05"
+  goalreach experiment impair --rows "delay=50;delay=50,profile=slow_links" --out runs/impair50 --json
+  goalreach experiment impair --rows "delay=10,partition,partition_s=6" --speed 2
+
+Each row takes 2-4 min of wall time at speed 1 with 2 goals; they run one after the other (real time: run
+nothing heavy beside them). Progress per row goes to stderr; the table (or with --json one JSON object) to
+stdout; result.json (rewritten after every row), impair.png and every stack's logs (row<i>/) to --out.
+"""
+    p = groups["experiment"].add_parser(
+        "impair",
+        help="the impairment matrix: compute links behind a relay (delay, jitter, cap, UDP loss, partition)",
+        description="Each row runs the stand-in stack in real time with the compute services (localization, "
+        "planner, supervisor) joining the router through a user-space relay, drives the first --goals "
+        "asphalt goals and, after the last one, injects a pose fault through the API: mission completed, "
+        "goal RMSE, false brakes (supervisor brakes before the fault + actuator stale-command episodes), "
+        "robot time from the fault to the supervisor's BRAKE, wall time to zero drive output. A partition "
+        "row instead cuts the links while driving, heals, acknowledges and resumes.",
+        epilog=impair_epilog,
+    )
+    p.add_argument(
+        "--rows",
+        default=impair_rows,
+        help="the rows, ';'-separated; each a ','-separated list of key=value and flags (see below)",
+    )
+    p.add_argument("--speed", type=float, default=1.0, help="robot seconds per wall second")
+    p.add_argument("--goals", type=int, default=2, help="the first N goals of the asphalt sequence")
+    p.add_argument("--seed", type=int, default=0, help="simulation, loss and jitter seed")
+    p.add_argument("--profile", default="paper", help="parameter profile of every row unless it sets one")
+    p.add_argument(
+        "--fault",
+        default="pose_jump",
+        help="pose fault injected after each row's last goal (none: no fault)",
+    )
+    p.add_argument("--fault-magnitude", type=float, default=0.5, help="m or rad by kind")
+    p.add_argument("--fault-duration", type=float, default=0.25, help="robot seconds the fault lasts")
+    p.add_argument("--out", type=Path, default=Path("runs/impair"), help="logs per row, result.json, PNG")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+
+    def _impair(args: argparse.Namespace) -> int:
+        from services.experiments.impair import ImpairSpec, RowSpecError, check_spec, parse_rows, run_matrix
+
+        base = ImpairSpec(
+            speed=args.speed,
+            goals=args.goals,
+            seed=args.seed,
+            profile=args.profile,
+            fault=None if args.fault == "none" else args.fault,
+            fault_magnitude=args.fault_magnitude,
+            fault_duration_s=args.fault_duration or None,
+        )
+        try:
+            if args.speed <= 0:
+                raise RowSpecError(f"--speed must be positive, got {args.speed:g}")
+            check_spec(base)
+            rows = parse_rows(args.rows, base)
+        except RowSpecError as exc:
+            raise BadInput(f"goalreach experiment impair: {exc}") from exc
+        result = run_matrix(rows, args.out)
+        emit(result, args.json, result["markdown"])
+        return 0
+
+    p.set_defaults(func=_impair)
+
     p = commands.add_parser(
         "chaos",
         help="the fail-safe campaign: kill each process, forged stamps, junk floods (README 'Fail safe')",
@@ -195,7 +325,9 @@ def _spec(
     args: argparse.Namespace, goals: list[tuple[float, float]], fault: str | None, fault_goal: int | None
 ) -> Any:
     from services.experiments.runner import Spec
+    from services.experiments.sequences import park_heading
 
+    # The robot starts every run at the simulator's default pose, heading 0 (services/robot/__main__.py).
     return Spec(
         terrain=args.terrain,
         goals=goals,
@@ -211,6 +343,7 @@ def _spec(
         localization=args.localization,
         planner=args.planner,
         vision_backend=args.vision_backend,
+        park_heading_rad=park_heading(args.park_heading, 0.0),
     )
 
 

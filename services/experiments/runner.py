@@ -25,6 +25,7 @@ from services.actuator.progress import Progress
 from services.launcher import ROBOT_SERVICES, ProcessGroup, start_stack
 from services.planner.policy import DEFAULT_PLANNER_PROFILE, planner_profile
 from shared.bus import AliveSet, Bus, Received, open_session, read_record
+from shared.geometry import wrap_pi
 from shared.keys import Topic
 from shared.messages import (
     Clock,
@@ -37,10 +38,10 @@ from shared.messages import (
     GoalSpec,
     MissionGoal,
     Mode,
-    Point,
     Pose,
     Reason,
     Reference,
+    SafeSite,
     Transition,
     Truth,
 )
@@ -74,6 +75,8 @@ class Spec:
     fault_magnitude: float | None = None
     fault_duration_s: float | None = 0.25
     safe_site: tuple[float, float] = (0.0, 0.0)
+    # The safe site's parking heading, rad (None: the paper's safe site, no turn; issue 11).
+    park_heading_rad: float | None = None
     profile: str = "paper"
     max_robot_s: float | None = None
     # Wall-clock limit; None: 900 s with the stand-in, else 3 s per robot second of the robot-time budget
@@ -153,6 +156,7 @@ def run_experiment(spec: Spec) -> dict[str, Any]:
     suffix = "" if spec.localization == "standin" else f"-{spec.localization}"
     suffix += "" if spec.planner == "governed" else f"-{spec.planner}"
     suffix += "-slam" if spec.localization == "stereo" and spec.vision_backend == "slam" else ""
+    suffix += "" if spec.park_heading_rad is None else "-park"
     out_dir = spec.out_dir or Path("runs") / f"experiment-{spec.terrain}-seed{spec.seed}{suffix}"
     out_dir.mkdir(parents=True, exist_ok=True)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -215,7 +219,9 @@ def run_experiment(spec: Spec) -> dict[str, Any]:
                     stamp_s=0.0,
                     mission_id=mission_id,
                     goals=[GoalSpec(x=x, y=y) for x, y in spec.goals],
-                    safe_site=Point(x=spec.safe_site[0], y=spec.safe_site[1]),
+                    safe_site=SafeSite(
+                        x=spec.safe_site[0], y=spec.safe_site[1], heading_rad=spec.park_heading_rad
+                    ),
                 )
             )
             if spec.fault is not None and spec.fault_goal is not None:
@@ -274,8 +280,13 @@ def run_experiment(spec: Spec) -> dict[str, Any]:
 
 
 def _truth_at(record: Record, stamp_s: float) -> Truth | None:
+    return _at(record.truths, stamp_s)
+
+
+def _at(stream: list[Any], stamp_s: float) -> Any:
+    """The last message of a stamp-ordered stream at or before ``stamp_s`` (None: none)."""
     best = None
-    for t in record.truths:
+    for t in stream:
         if t.stamp_s <= stamp_s + 1e-9:
             best = t
         else:
@@ -320,6 +331,14 @@ def summarize(spec: Spec, record: Record, wall_s: float, mission_id: str) -> dic
             "reached_at_s": safe.stamp_s,
         }
         errors.append(safe.error_m)
+        if spec.park_heading_rad is not None:
+            pose = _at(record.poses, safe.stamp_s)
+            safe_return["heading_rad"] = spec.park_heading_rad
+            if pose is not None:
+                safe_return["final_theta_rad"] = pose.theta_rad
+                safe_return["heading_error_rad"] = abs(wrap_pi(pose.theta_rad - spec.park_heading_rad))
+            if truth is not None:
+                safe_return["heading_error_truth_rad"] = abs(wrap_pi(truth.theta_rad - spec.park_heading_rad))
         if truth is not None:
             safe_return["final_truth"] = [truth.x_m, truth.y_m]
             safe_return["error_truth_m"] = math.hypot(

@@ -11,6 +11,9 @@ class FieldSequence:
     goals: tuple[tuple[float, float], ...]
     fault_goal: int  # 1-based, as the paper counts
     safe_site: tuple[float, float] = (0.0, 0.0)
+    # The robot's heading at the start of the sequence (the simulated robot's default start pose): the
+    # parking heading ``--park-heading start`` gives the safe site (issue 11).
+    start_heading_rad: float = 0.0
     paper_finals: tuple[tuple[float, float], ...] = ()  # the paper's final positions, safe site last
     paper_rmse_m: float = 0.0
 
@@ -48,6 +51,19 @@ FIELD = {
         paper_rmse_m=0.0382,
     ),
 }
+
+
+PARK_HEADINGS = ("none", "start")
+
+
+def park_heading(choice: str, start_heading_rad: float = 0.0) -> float | None:
+    """The safe site's parking heading for ``--park-heading``: ``none`` (the paper's safe site, no turn) or
+    ``start`` (the heading the robot had at the mission's start, where its first views were taken)."""
+    if choice == "none":
+        return None
+    if choice == "start":
+        return start_heading_rad
+    raise ValueError(f"--park-heading must be one of {', '.join(PARK_HEADINGS)}, not {choice!r}")
 
 
 def parse_goals(text: str) -> list[tuple[float, float]]:

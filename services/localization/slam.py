@@ -149,6 +149,17 @@ class SlamParams:
     # ORB-SLAM3 asks for 3 consecutive verified keyframes; 2 here: a robot that comes back to its start
     # and stops there makes only a few keyframes at the old place (README: no false closure in any run).
     loop_consistency: int = 2
+    # ORB-SLAM3's verification in the covisibility window (its paper, section VI-A, step 5): a loop verified
+    # at a keyframe is checked at once at up to this many of its covisible keyframes (most shared points
+    # first, all newer than the candidate by loop_min_kf_gap); each that verifies against the same candidate
+    # with the same correction counts towards loop_consistency, so a robot that parks at the old place (no
+    # later keyframe comes) still closes its loop, without waiting for keyframes in time. "The same": the
+    # query's pose corrected by the covisible keyframe's own verified transform lies within loop_agree_m
+    # and loop_agree_rad of its verified pose (the two corrections differ by the drift between two
+    # neighbouring keyframes and PnP noise, millimetres; a false match agrees with another by chance only).
+    loop_covisible_checks: int = 3
+    loop_agree_m: float = 0.05
+    loop_agree_rad: float = 0.02
     essential_min_shared: int = 100  # ORB-SLAM's essential-graph covisibility edges
     relocalize_frames: int = 60  # ORB-SLAM3: 3 s of relocalization attempts after a loss, at 20 Hz
     reloc_candidates: int = 5
@@ -418,6 +429,8 @@ class StereoSLAM:
         self._last_pids = np.zeros(0, np.int64)
         self._recent_points: list[int] = []
         self.loop_log: list[tuple[int, int]] = []  # (frame of the query, frame of the loop keyframe)
+        # The covisibility window's checks: (query frame, covisible frame, correction gap m, rad).
+        self.loop_agreement: list[tuple[int, int, float, float]] = []
         self._loop_streak: tuple[int, int] = (-1, 0)  # (candidate kf, consecutive verifications)
         self._pending: FloatArray | None = None  # correction waiting to be applied to tracking
         self._pending_map: int | None = None
@@ -529,6 +542,8 @@ class StereoSLAM:
                 "loop_candidates",
                 "loops_detected",
                 "loops_rejected",
+                "loops_covisible",
+                "loops_disagreeing",
                 "relocalizations",
                 "merges",
                 "ba_runs",
@@ -1246,10 +1261,44 @@ class StereoSLAM:
         prev, streak = self._loop_streak
         near = prev >= 0 and (best.kf_id == prev or best.kf_id in self._covisible(prev, 1) or prev in covis)
         streak = streak + 1 if (near or prev < 0) else 1
+        if streak < p.loop_consistency:
+            streak += self._covisible_agreement(kf, best, p.loop_consistency - streak)
         self._loop_streak = (best.kf_id, streak)
         if streak >= p.loop_consistency:
             self._close_loop(kf, best)
             self._loop_streak = (-1, 0)
+
+    def _covisible_agreement(self, kf: _Keyframe, match: _Match, needed: int) -> int:
+        """How many (at most ``needed``) of the query's covisible keyframes verify against the same candidate
+        with the same correction (``SlamParams.loop_covisible_checks``)."""
+        p = self.params
+        if needed <= 0 or p.loop_covisible_checks <= 0:
+            return 0
+        agree = 0
+        window = [
+            c
+            for c in self._covisible(kf.id)
+            if c in self.kfs and self.kfs[c].map_id == kf.map_id and c > match.kf_id + p.loop_min_kf_gap
+        ]
+        for c in window[: p.loop_covisible_checks]:
+            other = self.kfs[c]
+            query = _StereoPoints(other.uv.astype(np.float32), other.octave, other.words, other.xyz)
+            found = self._verify(query, match.kf_id)
+            if found is None:
+                continue
+            # The query's pose as the covisible keyframe's correction puts it, against its own verified pose.
+            moved = found.pose @ _inverse(other.pose) @ kf.pose
+            gap = _inverse(match.pose) @ moved
+            gap_m, gap_rad = float(np.linalg.norm(gap[:3, 3])), _rotation_angle(gap)
+            self.loop_agreement.append((kf.frame, other.frame, gap_m, gap_rad))
+            if gap_m > p.loop_agree_m or gap_rad > p.loop_agree_rad:
+                self.counts["loops_disagreeing"] += 1
+                continue
+            self.counts["loops_covisible"] += 1
+            agree += 1
+            if agree >= needed:
+                break
+        return agree
 
     def _close_loop(self, kf: _Keyframe, match: _Match) -> None:
         map_kfs = self.maps[kf.map_id]

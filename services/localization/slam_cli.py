@@ -3,13 +3,15 @@
 The paper reports, for ORB-SLAM3 on its robot: pose rate 20 Hz, 2000 features, keyframe APE 0.5428 m,
 odometry APE 0.5028 m and RPE 0.1096 m on sequence 3, and 3 of 7 possible loops closed. Here a field sequence
 is first driven in the closed loop (lockstep, stand-in localization, the paper's pose fault at its goal, so
-that the mission ends with the return to the start where a loop can close) to record the robot's ground-truth
-path; that path is then rendered frame by frame by the camera's renderer (the same deterministic world the
-camera process renders) and fed to the SLAM back end and, as the baseline, to the frame-to-keyframe
-odometry. Metrics follow evo's definitions (:mod:`services.localization.slam_eval`): keyframe APE and
-odometry APE after a rigid SE(3) alignment without scale, RPE over one frame, loops closed against possible,
-false closures, tracking losses and relocalizations. ``--truth FILE`` replays a recorded ``robot.jsonl``
-instead of driving; ``--kitti DIR`` adds the same metrics on a KITTI-format excerpt.
+that the mission ends with the return to the start where a loop can close; ``--park-heading start``, the
+default, turns the robot at the safe site to the heading it started with, so that it sees its first views
+again) to record the robot's ground-truth path; that path is then rendered frame by frame by the camera's
+renderer (the same deterministic world the camera process renders) and fed to the SLAM back end and, as
+the baseline, to the frame-to-keyframe odometry. Metrics follow evo's definitions
+(:mod:`services.localization.slam_eval`): keyframe APE and odometry APE after a rigid SE(3) alignment
+without scale, RPE over one frame, loops closed against possible, false closures, tracking losses and
+relocalizations. ``--truth FILE`` replays a recorded ``robot.jsonl`` instead of driving; ``--kitti DIR``
+adds the same metrics on a KITTI-format excerpt.
 """
 
 from __future__ import annotations
@@ -44,12 +46,18 @@ def register(groups: dict[str, Any]) -> None:
         help="the paper's SLAM table: keyframe / odometry APE, RPE, loops, losses on a field sequence",
         description=__doc__.splitlines()[0],
     )
-    p.add_argument(
-        "--terrain", choices=TERRAINS, default="asphalt", help="field sequence and world"
-    )
+    p.add_argument("--terrain", choices=TERRAINS, default="asphalt", help="field sequence and world")
     p.add_argument("--seed", type=int, default=0, help="seed of the closed-loop drive and of the rendering")
     p.add_argument(
         "--truth", type=Path, help="replay this recorded robot.jsonl instead of driving the sequence"
+    )
+    p.add_argument(
+        "--park-heading",
+        choices=["none", "start"],
+        default="start",
+        help="the drive's safe site parking heading: start (default: at the safe site the robot turns in "
+        "place to the heading it started with, so the return can close a loop) or none (the paper's safe "
+        "site: it rests facing wherever it arrived; no loop is possible on the field sequences)",
     )
     p.add_argument("--frames", type=int, default=0, help="only the first N frames (0: all)")
     p.add_argument("--kitti", type=Path, help="also evaluate on this KITTI-format excerpt")
@@ -64,21 +72,29 @@ def register(groups: dict[str, Any]) -> None:
     p.set_defaults(func=_eval_slam)
 
 
-def drive_truth(terrain: str, seed: int, out: Path) -> Path:
-    """Drive the field sequence in the closed loop (stand-in localization) and return its robot record."""
+def drive_truth(terrain: str, seed: int, out: Path, park: str = "none") -> Path:
+    """Drive the field sequence in the closed loop (stand-in localization) and return its robot record;
+    ``park`` is the safe site's parking heading (``--park-heading``)."""
     from services.experiments.runner import Spec, run_experiment
-    from services.experiments.sequences import FIELD
+    from services.experiments.sequences import FIELD, park_heading
 
     seq = FIELD[terrain]
+    heading = park_heading(park, seq.start_heading_rad)
     spec = Spec(
         terrain=terrain,
         goals=list(seq.goals),
         seed=seed,
         fault="pose_jump",
         fault_goal=seq.fault_goal,
-        out_dir=out / f"drive-{terrain}-seed{seed}",
+        park_heading_rad=heading,
+        out_dir=out / (f"drive-{terrain}-seed{seed}" + ("" if heading is None else "-park")),
     )
-    log.info("driving the %s field sequence (seed %d) to record its ground truth", terrain, seed)
+    log.info(
+        "driving the %s field sequence (seed %d, parking heading %s) to record its ground truth",
+        terrain,
+        seed,
+        park,
+    )
     run_experiment(spec)
     return spec.out_dir / "record" / "robot.jsonl"  # type: ignore[operator]
 
@@ -91,7 +107,7 @@ def _eval_slam(args: argparse.Namespace) -> int:
     from services.localization.slam_eval import evaluate_kitti, evaluate_rendered, load_truth
 
     args.out.mkdir(parents=True, exist_ok=True)
-    record = args.truth or drive_truth(args.terrain, args.seed, args.out)
+    record = args.truth or drive_truth(args.terrain, args.seed, args.out, args.park_heading)
     truth = load_truth(record)
     if args.frames:
         truth = truth[: args.frames]
@@ -99,11 +115,13 @@ def _eval_slam(args: argparse.Namespace) -> int:
         raise SystemExit(f"goalreach eval slam: {record} has {len(truth)} truth frames; need at least 10")
     log.info("rendering and tracking %d frames of the %s world", len(truth), args.terrain)
     field = evaluate_rendered(args.terrain, truth, seed=args.seed, threaded=args.threaded)
-    plot = args.out / f"slam_{args.terrain}.png"
+    tag = "" if args.truth or args.park_heading == "none" else "_park"
+    plot = args.out / f"slam_{args.terrain}{tag}.png"
     _plot(plot, field["_trajectories"], f"SLAM back end, {args.terrain} field sequence, seed {args.seed}")
     result: dict[str, Any] = {
         "terrain": args.terrain,
         "seed": args.seed,
+        "park_heading": None if args.truth else args.park_heading,
         "truth": str(record),
         "source": f"rendered replay of the recorded path {record}"
         if args.truth
@@ -114,7 +132,7 @@ def _eval_slam(args: argparse.Namespace) -> int:
     }
     if args.kitti is not None:
         result["kitti"] = _public(evaluate_kitti(args.kitti))
-    (args.out / f"result_{args.terrain}.json").write_text(json.dumps(result, default=str))
+    (args.out / f"result_{args.terrain}{tag}.json").write_text(json.dumps(result, default=str))
     emit(result, args.json, _table(result))
     return 0
 

@@ -195,6 +195,7 @@ def evaluate(
         "loop_events_closed": events_closed,
         "false_loops": false_loops(slam.loop_log, truth_cam),
         "loop_frames": slam.loop_log,
+        "loop_agreement": slam.loop_agreement,
         "tracking_losses": int(losses),
         "tracking": {s.value.lower(): int(sum(1 for x in states if x == s)) for s in TrackingState},
         "process_ms_median": float(np.median(ms)),

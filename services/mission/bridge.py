@@ -332,7 +332,9 @@ class Bridge:
                 robot_id=self.robot_id,
                 name=req.name,
                 goals=[GoalRecord(i, g.x, g.y, g.on_failure, g.goal_tol_m) for i, g in enumerate(req.goals)],
-                safe_site=GoalRecord(SAFE_SITE_INDEX, req.safe_site.x, req.safe_site.y),
+                safe_site=GoalRecord(
+                    SAFE_SITE_INDEX, req.safe_site.x, req.safe_site.y, heading_rad=req.safe_site.heading_rad
+                ),
                 goal_tol_m=req.goal_tol_m,
                 on_failure=req.on_failure,
                 planner=req.planner,

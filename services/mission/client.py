@@ -284,6 +284,12 @@ def register(commands: Any, groups: dict[str, Any]) -> None:
         help="where the robot returns after a brake, m (negative values as typed: -1,0)",
     )
     p.add_argument(
+        "--safe-heading",
+        type=float,
+        metavar="RAD",
+        help="the safe site's parking heading: the robot turns there to face it (default: none, no turn)",
+    )
+    p.add_argument(
         "--tol", type=float, default=DEFAULT_GOAL_TOL_M, metavar="M", help="a goal is reached within this, m"
     )
     p.add_argument(
@@ -487,6 +493,8 @@ def _submit(args: argparse.Namespace, client: Client, prog: str) -> int:
         "on_failure": args.on_failure,
         "name": args.name,
     }
+    if args.safe_heading is not None:
+        body["safe_site"]["heading_rad"] = args.safe_heading
     if args.planner is not None:
         body["planner"] = args.planner
     _, mission = client.post("/missions", body)

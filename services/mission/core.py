@@ -45,8 +45,8 @@ from shared.messages import (
     MissionGoal,
     Mode,
     PlannerChoice,
-    Point,
     Reason,
+    SafeSite,
     SupervisorState,
     Transition,
 )
@@ -164,6 +164,7 @@ class GoalRecord:
     y: float
     on_failure: FailurePolicy | None = None
     goal_tol_m: float | None = None  # None: the mission's
+    heading_rad: float | None = None  # the safe site's parking heading (None: no turn; goals have none)
     state: GoalState = GoalState.PENDING
     final: tuple[float, float] | None = None
     error_m: float | None = None
@@ -227,7 +228,9 @@ class MissionRecord:
             goals=[
                 GoalSpec(x=g.x, y=g.y, on_failure=g.on_failure, goal_tol_m=g.goal_tol_m) for g in self.goals
             ],
-            safe_site=Point(x=self.safe_site.x, y=self.safe_site.y),
+            safe_site=SafeSite(
+                x=self.safe_site.x, y=self.safe_site.y, heading_rad=self.safe_site.heading_rad
+            ),
             goal_tol_m=self.goal_tol_m,
             on_failure=self.on_failure,
             planner=self.planner,

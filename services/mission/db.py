@@ -175,6 +175,11 @@ MIGRATIONS: tuple[str, ...] = (
     ALTER TABLE samples ADD COLUMN circle_x REAL;
     ALTER TABLE samples ADD COLUMN circle_y REAL;
     """,
+    # 5: the safe site's parking heading (issue 11), on its goal row (idx -1); NULL: no turn, and always
+    # NULL on the goals.
+    """
+    ALTER TABLE goals ADD COLUMN heading_rad REAL;
+    """,
 )
 # The columns of a sample after its mission, in order (SampleRow's fields, the wheels flattened).
 SAMPLE_COLUMNS = (
@@ -419,8 +424,8 @@ class Database:
             conn.execute(
                 """
                 INSERT INTO goals (mission_id, idx, x, y, on_failure, state, final_x, final_y, error_m,
-                                   started_s, ended_s, goal_tol_m)
-                VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)
+                                   started_s, ended_s, goal_tol_m, heading_rad)
+                VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)
                 ON CONFLICT (mission_id, idx) DO UPDATE SET
                     state = excluded.state, final_x = excluded.final_x, final_y = excluded.final_y,
                     error_m = excluded.error_m, started_s = excluded.started_s, ended_s = excluded.ended_s
@@ -438,6 +443,7 @@ class Database:
                     g.started_s,
                     g.ended_s,
                     g.goal_tol_m,
+                    g.heading_rad,
                 ),
             )
 
@@ -776,6 +782,7 @@ def _goal(r: sqlite3.Row) -> GoalRecord:
         started_s=r["started_s"],
         ended_s=r["ended_s"],
         goal_tol_m=r["goal_tol_m"],
+        heading_rad=r["heading_rad"],
     )
 
 

@@ -28,6 +28,7 @@ def goal_public(g: GoalRecord) -> GoalPublic:
         y=g.y,
         on_failure=g.on_failure,
         goal_tol_m=g.goal_tol_m,
+        heading_rad=g.heading_rad,
         state=g.state,
         final=PointPublic(x=g.final[0], y=g.final[1]) if g.final else None,
         error_m=g.error_m,

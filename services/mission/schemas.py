@@ -21,7 +21,7 @@ from shared.messages import (
     HoldCode,
     Mode,
     PlannerChoice,
-    Point,
+    SafeSite,
 )
 
 # Kinds whose ``magnitude`` means something (m, rad or s; see shared.messages.FaultKind).
@@ -203,7 +203,11 @@ class MissionCreate(_In):
     """A goal sequence for the robot; the supervisor executes it goal after goal."""
 
     goals: list[GoalCreate] = Field(min_length=1, max_length=1000)
-    safe_site: Point = Field(default_factory=lambda: Point(x=0.0, y=0.0))
+    safe_site: SafeSite = Field(
+        default_factory=lambda: SafeSite(x=0.0, y=0.0),
+        description="where the robot returns after a brake; with heading_rad (rad) it then turns in place "
+        "there to face it (issue 11); without (null): the paper's safe site, no turn",
+    )
     goal_tol_m: float = Field(
         default=DEFAULT_GOAL_TOL_M, gt=0.0, le=5.0, description="a goal is reached within this, m"
     )
@@ -229,6 +233,9 @@ class GoalPublic(_Out):
     y: float
     on_failure: FailurePolicy | None
     goal_tol_m: float | None = Field(description="its own tolerance, m; null: the mission's")
+    heading_rad: float | None = Field(
+        default=None, description="the safe site's parking heading, rad; null: none (goals have none)"
+    )
     state: GoalState
     final: PointPublic | None = Field(description="where the robot came to rest")
     error_m: float | None = Field(description="distance of the final position from the goal, m")

@@ -128,3 +128,37 @@ def rest_pose(
     y1 = y + p.dt_s * np.sum(vk * np.sin(heading), axis=1)
     th1 = wrap_pi_array(theta + p.dt_s * np.sum(wk, axis=1))
     return x1, y1, th1
+
+
+# --- the parking turn at the safe site (issue 11) ---------------------------------------------------------
+
+# decision (issue 11): the slowest turn rate the parking turn commands while its heading error is above half
+# the tolerance. Below about 2 v_s / B = 0.011 rad/s the drives do not turn the robot at all (``goalreach
+# bench turn``: 0.0012 rad/s achieved at 0.010 commanded on asphalt); 0.03 rad/s turns it at 0.019 rad/s on
+# asphalt and 0.005 rad/s on soft soil (same bench, seed 0), and braking it to zero at the 0.02 rad/s^2
+# limit carries the reference 0.0225 rad further, under the 0.05 rad tolerance. A module constant, not a
+# ``PlannerParams`` field: every field of that group is in the shipped Q-tables' fingerprint
+# (``tables.params_fingerprint``), so a new one would orphan them without changing what they learned.
+PARK_OMEGA_MIN_RADPS = 0.03
+
+
+def park_turn_step(w: float, heading_error_rad: float, tol_rad: float, p: PlannerParams) -> float:
+    """One step of the turn in place to a parking heading (v = 0): the next omega reference.
+
+    The wanted rate is the one that can still be braked to zero at the angular-acceleration limit before the
+    heading error is used up, sign(e) min(omega_max, max(``PARK_OMEGA_MIN_RADPS``, sqrt(2 a_omega |e|))),
+    and zero once |e| <= tol / 2; omega moves toward it by at most a_omega dt per step and stays within
+    [omega_min, omega_max]. Computed from the measured heading every step, so a robot that turns slower than
+    its reference (slip) is carried on rather than stopped short. One state, Python floats.
+    """
+    e = heading_error_rad
+    a = p.a_omega_max_radps2
+    if abs(e) <= 0.5 * tol_rad:
+        wanted = 0.0
+    else:
+        rate = min(p.omega_max_radps, max(PARK_OMEGA_MIN_RADPS, (2.0 * a * abs(e)) ** 0.5))
+        wanted = rate if e > 0.0 else -rate
+    dw = a * p.dt_s
+    # Exactly the wanted rate once it is within one step: a turn ends at omega = 0.0, not at a rounding rest.
+    w1 = wanted if abs(wanted - w) <= dw else w + (dw if wanted > w else -dw)
+    return min(p.omega_max_radps, max(p.omega_min_radps, w1))

@@ -17,7 +17,8 @@ Behaviour (the pure part is :class:`~services.planner.policy.PlannerCore`):
   from the chosen accelerations; d and e come from the measured pose;
 * once d <= goalTol the reference brakes to rest; at rest the planner publishes the goal event (final = the
   pose, error = its distance to the goal) *before* the reference of the same stamp, which then says
-  ``goal_reached``;
+  ``goal_reached``; a goal with ``heading_rad`` (the safe site's parking heading) first turns in place to
+  within its ``heading_tol_rad`` and counts as at rest after that turn;
 * an invalid pose or no active goal gives ``valid = false`` and v = omega = 0, while the planner's own
   (v, omega) brake toward zero within the acceleration limits, so the reference resumes from a speed the
   robot can have; the same braking runs while the supervisor is in BRAKE;
@@ -130,6 +131,8 @@ class PlannerNode:
                 msg.is_safe_site,
                 msg.attempt,
                 msg.planner,
+                msg.heading_rad,
+                msg.heading_tol_rad,
             )
             if msg.active
             else None
@@ -152,8 +155,10 @@ class PlannerNode:
                 self.goal_stamp_s = msg.stamp_s
                 self._set_active_goal(msg)
         elif isinstance(msg, SupervisorState):
-            if self.supervisor is None or msg.stamp_s >= self.supervisor.stamp_s or self._time_went_back(
-                msg.stamp_s, self.supervisor.stamp_s
+            if (
+                self.supervisor is None
+                or msg.stamp_s >= self.supervisor.stamp_s
+                or self._time_went_back(msg.stamp_s, self.supervisor.stamp_s)
             ):
                 # Only the newest state may set the goal: a late, older state must not revive an old goal.
                 self.supervisor = msg

@@ -23,7 +23,7 @@ from services.planner.episodes import is_reached
 from services.planner.errors import PlannerError
 from services.planner.features import ActionGrid, Bins, goal_features, make_actions, make_bins
 from services.planner.governors import goal_brake_step
-from services.planner.kinematics import brake_step, omega_next, speed_next
+from services.planner.kinematics import brake_step, omega_next, park_turn_step, speed_next
 from services.planner.ops import SCALAR, VECTOR
 from services.planner.policy_side import PolicySide, ZeroLock, profile_side
 from services.planner.tables import (
@@ -37,7 +37,8 @@ from services.planner.tables import (
     planner_profile,
     save_qtable,
 )
-from shared.messages import PlannerChoice
+from shared.geometry import wrap_pi
+from shared.messages import DEFAULT_HEADING_TOL_RAD, PlannerChoice
 from shared.params import Params, PlannerParams, load_params
 
 __all__ = [
@@ -120,10 +121,20 @@ class Goal:
     is_safe_site: bool = False
     attempt: int = 0  # a new approach to the same goal restarts it
     planner: PlannerChoice | None = None  # None: the service's default
+    heading_rad: float | None = None  # the safe site's parking heading (None: rest where reached, no turn)
+    heading_tol_rad: float = DEFAULT_HEADING_TOL_RAD
 
     @property
-    def key(self) -> tuple[str, int, float, float, int, PlannerChoice | None]:
-        return (self.mission_id, self.goal_index, self.x_m, self.y_m, self.attempt, self.planner)
+    def key(self) -> tuple[str, int, float, float, int, PlannerChoice | None, float | None]:
+        return (
+            self.mission_id,
+            self.goal_index,
+            self.x_m,
+            self.y_m,
+            self.attempt,
+            self.planner,
+            self.heading_rad,
+        )
 
 
 class Controller(Protocol):
@@ -226,6 +237,12 @@ class PlannerCore:
     * d <= goalTol once: from then on (v, omega) brake to rest (:func:`kinematics.brake_step`, under the
       stopping governor :func:`governors.goal_brake_step`); the first output at rest has ``rest_event``;
       later ones report ``goal_reached`` with a zero reference;
+    * a goal with a parking heading (the safe site's, issue 11): at rest after the brake, the robot turns in
+      place (v = 0, :func:`kinematics.park_turn_step`) until the heading is within the goal's tolerance and
+      omega is back at zero; only then is it at rest and reached (``rest_event``, ``goal_reached``). The
+      turn steers by the measured heading every step, so an overshoot (or a correction of the pose during
+      the turn) is turned back; once parked it stays parked (the supervisor re-approaches a site whose
+      heading is off after that);
     * no goal, an invalid pose, or ``hold`` (supervisor braking): the output is invalid with v = omega = 0
       and the integrator brakes toward zero within the acceleration limits, so that the reference resumes
       from a speed the robot can actually have when the pose or the goal comes back.
@@ -245,6 +262,7 @@ class PlannerCore:
         self.w = 0.0
         self.reached = False
         self.at_rest_reported = False
+        self.parked = False  # the parking turn is done (goals without a heading never turn)
 
     def set_goal(self, goal: Goal | None) -> bool:
         """Pursue ``goal`` (None: hold still). Returns True when the goal changed and per-goal state reset."""
@@ -257,6 +275,7 @@ class PlannerCore:
         if changed:
             self.reached = False
             self.at_rest_reported = False
+            self.parked = False
             self.controller = controller
             self.p = controller.params
         return changed
@@ -286,12 +305,16 @@ class PlannerCore:
         d, e = goal_features(SCALAR, x_m, y_m, theta_rad, goal.x_m, goal.y_m)
         if not self.reached and is_reached(d, goal.goal_tol_m):
             self.reached = True
+        if self.reached and goal.heading_rad is not None and (self.v == 0.0 or hold):
+            return self._park(goal, d, e, theta_rad, hold)
         if self.reached:
             if self.controller.governed_brake:
                 self.v, self.w = goal_brake_step(SCALAR, self.v, self.w, d, e, self.p)
             else:
                 self._brake()
             at_rest = self.v == 0.0 and self.w == 0.0
+            if at_rest and goal.heading_rad is not None:
+                return self._park(goal, d, e, theta_rad, hold)
             event = at_rest and not self.at_rest_reported
             if event:
                 self.at_rest_reported = True
@@ -316,4 +339,21 @@ class PlannerCore:
             action_exec=dec.action_exec,
             hysteresis_active=dec.hysteresis_active,
             zero_lock_active=dec.zero_lock_active,
+        )
+
+    def _park(self, goal: Goal, d: float, e: float, theta_rad: float, hold: bool) -> PlannerOutput:
+        """At the goal, v = 0: turn in place to the goal's heading, then rest (reached)."""
+        assert goal.heading_rad is not None
+        error = wrap_pi(goal.heading_rad - theta_rad)
+        if hold:
+            self._brake()  # the supervisor brakes: omega down within the limit, no turn
+        elif not self.parked:
+            self.w = park_turn_step(self.w, error, goal.heading_tol_rad, self.p)
+            self.parked = self.w == 0.0 and abs(error) <= goal.heading_tol_rad
+        at_rest = self.parked and self.v == 0.0 and self.w == 0.0
+        event = at_rest and not self.at_rest_reported
+        if event:
+            self.at_rest_reported = True
+        return PlannerOutput(
+            self.v, self.w, True, d, e, goal_reached=at_rest, rest_event=event, final_error_m=d
         )

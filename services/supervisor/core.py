@@ -37,8 +37,8 @@ Transitions (each with a reason code; guards are checked in this order while a m
 | WARNING | RUN | rho < rho_warn | rho_ok |
 | BRAKE | SAFE_RETURN | at rest, no fault for T_lost, goal policy safe_return | braked_to_rest |
 | BRAKE | BRAKE (hold) | at rest, no fault for T_lost, goal policy hold | holding |
-| SAFE_RETURN | SAFE_RETURN | safe site within d_s (robot at rest) | safe_site_reached |
-| SAFE_RETURN | SAFE_RETURN | at rest outside d_s, or out of budget: approach again | safe_return_retry |
+| SAFE_RETURN | SAFE_RETURN | at rest within d_s (and its heading, if any) | safe_site_reached |
+| SAFE_RETURN | SAFE_RETURN | at rest off d_s or the heading, or out of budget: again | safe_return_retry |
 | SAFE_RETURN | BRAKE, hold | ``safe_return_attempts`` approaches failed | safe_return_failed |
 | BRAKE, SAFE_RETURN | RUN | operator acknowledge (robot at rest) | acknowledged |
 | RUN, WARNING | BRAKE, then RUN | operator cancel | cancelled |
@@ -71,6 +71,12 @@ circle are re-opened from the corrected pose (the planner steers from it anyway)
 ``localization_corrected``. A larger announced correction brakes (``correction_too_large``); a jump beyond
 what was announced, or any jump without an announcement, brakes as the paper's fault requires.
 
+Parking heading (issue 11): a safe site may name ``heading_rad``. The target then carries it with the
+supervisor's ``heading_tol_rad``; the planner turns in place there once within d_s, and the site counts as
+reached only when the planner reports rest *and* the pose is within d_s and within ``heading_tol_rad`` of the
+heading (else ``safe_return_retry``, as for a rest outside d_s). Its return budget has a second half turn.
+A correction announced during the turn re-plans as above; resting outside d_s after it re-approaches.
+
 Progress (issue 12): every goal has a time budget, ``goal_time_factor`` x (segment length / v_max + pi /
 omega_max) + ``goal_time_margin_s`` of robot time; a goal that outlives it brakes (``goal_timeout``) and ends
 in the mission's failure policy. The safe return re-approaches a site the robot came to rest outside d_s of
@@ -101,6 +107,7 @@ from typing import Any
 from shared.geometry import safety_circle, wrap_pi
 from shared.messages import (
     DEFAULT_GOAL_TOL_M,
+    DEFAULT_HEADING_TOL_RAD,
     WORLD_LIMIT_M,
     FailurePolicy,
     GoalSpec,
@@ -151,10 +158,21 @@ class MissionRejected(ValueError):
 
 
 def check_guard_band(p: SupervisorParams) -> None:
-    """The paper's condition eps_s > zeta_msr T_s: E cannot cross O between two evaluations."""
+    """The paper's condition eps_s > zeta_msr T_s (eq. 14): E cannot cross O between two evaluations.
+
+    zeta_msr bounds the measured pose rate, but nothing enforces it between two evaluations: what is
+    enforced is the pose-jump check, dp_max per frame (2 m/s at the paper's values). So the guard band must
+    also hold a whole accepted step, eps_s >= dp_max: then E(t_k) < O - eps_s and one accepted pose give
+    E(t_k+1) < O, whatever the pose rate (the paper's values meet it with equality, 0.10 m each).
+    """
     if not p.eps_s_m > p.zeta_msr_mps * p.T_s:
         raise SupervisorConfigError(
             f"guard band eps_s = {p.eps_s_m} m must exceed zeta_msr * T_s = {p.zeta_msr_mps * p.T_s:.4f} m"
+        )
+    if p.dp_max_m > p.eps_s_m:
+        raise SupervisorConfigError(
+            f"guard band eps_s = {p.eps_s_m} m must hold the largest accepted pose step dp_max = "
+            f"{p.dp_max_m} m: a step the pose-jump check lets through could cross O in one evaluation"
         )
 
 
@@ -200,6 +218,8 @@ class GoalTarget:
     is_safe_site: bool = False
     attempt: int = 0  # re-approaches of the same goal (the planner restarts it when this changes)
     planner: PlannerChoice | None = None
+    heading_rad: float | None = None  # the safe site's parking heading (None: no turn)
+    heading_tol_rad: float = DEFAULT_HEADING_TOL_RAD
 
 
 @dataclass(frozen=True)
@@ -616,10 +636,18 @@ class Supervisor:
             v, w = scale * v_ref, scale * w_ref
             if active and ref is not None and self._reached(ref) and pose is not None:
                 d = math.hypot(pose.x_m - self.target.x_m, pose.y_m - self.target.y_m)
-                if d <= p.d_s_m:
-                    self._safe_site_reached(now_s, pose, d)
-                else:
+                heading = self.target.heading_rad
+                turn = 0.0 if heading is None else abs(wrap_pi(pose.theta_rad - heading))
+                if d <= p.d_s_m and turn <= self.target.heading_tol_rad:
+                    self._safe_site_reached(now_s, pose, d, None if heading is None else turn)
+                elif d > p.d_s_m:
                     self._retry_return(now_s, f"at rest {d:.3f} m from the safe site (d_s = {p.d_s_m} m)")
+                else:
+                    self._retry_return(
+                        now_s,
+                        f"at rest {turn:.3f} rad from the parking heading "
+                        f"(tolerance {self.target.heading_tol_rad} rad)",
+                    )
             if self.mode == Mode.BRAKE:  # the return failed for good: ramp down from here
                 v, w = self._brake_profile()
 
@@ -725,13 +753,15 @@ class Supervisor:
             self.deadline_s = now_s + self._budget_s()
 
     def _budget_s(self) -> float:
-        """The time budget of the active goal (module docstring), from its first segment's length."""
+        """The time budget of the active goal (module docstring), from its first segment's length; a safe
+        site with a parking heading adds the second half turn at most that parking can need."""
         p, seg = self.params, self.segment
         if seg is None:
             return p.goal_time_margin_s
         v_max, w_max = self.limits
         length = math.hypot(seg.goal[0] - seg.start[0], seg.goal[1] - seg.start[1])
-        return p.goal_time_factor * (length / v_max + math.pi / w_max) + p.goal_time_margin_s
+        turns = 1.0 if self.target.heading_rad is None else 2.0
+        return p.goal_time_factor * (length / v_max + turns * math.pi / w_max) + p.goal_time_margin_s
 
     def _retry_return(self, now_s: float, why: str) -> bool:
         """Approach the safe site again, or give up after ``safe_return_attempts``; True if it braked."""
@@ -834,13 +864,19 @@ class Supervisor:
                 goal_tol_m=self.params.d_s_m,
                 is_safe_site=True,
                 planner=mission.planner,
+                heading_rad=site.heading_rad,
+                heading_tol_rad=self.params.heading_tol_rad,
             )
         )
         self.segment = None
         self.return_attempts = 0
         self._update_geometry(now_s)
+        facing = "" if site.heading_rad is None else f", parking at {site.heading_rad:.3f} rad"
         self._transition(
-            now_s, Mode.SAFE_RETURN, Reason.BRAKED_TO_REST, f"returning to ({site.x:.2f}, {site.y:.2f})"
+            now_s,
+            Mode.SAFE_RETURN,
+            Reason.BRAKED_TO_REST,
+            f"returning to ({site.x:.2f}, {site.y:.2f}){facing}",
         )
 
     def _hold(self, now_s: float, code: str, detail: str) -> None:
@@ -906,16 +942,19 @@ class Supervisor:
         if m is not None and self.completed:
             self._start_goal(len(m.goals), now_s)  # back to "mission complete", still watched
 
-    def _safe_site_reached(self, now_s: float, pose: PoseSample, error_m: float) -> None:
+    def _safe_site_reached(
+        self, now_s: float, pose: PoseSample, error_m: float, turn_rad: float | None = None
+    ) -> None:
         assert self.mission is not None
         self.at_safe_site = True
         self._record(now_s, -1, self.mission.safe_site, "reached", pose)
         self._set_target(GoalTarget(active=False, mission_id=self.mission.mission_id, is_safe_site=True))
+        facing = "" if turn_rad is None else f", {turn_rad:.3f} rad from the parking heading"
         self._transition(
             now_s,
             Mode.SAFE_RETURN,
             Reason.SAFE_SITE_REACHED,
-            f"within {error_m:.3f} m; acknowledge to resume",
+            f"within {error_m:.3f} m{facing}; acknowledge to resume",
         )
 
     def _goal_reached(self, now_s: float, pose: PoseSample | None) -> None:

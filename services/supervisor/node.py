@@ -467,6 +467,8 @@ class SupervisorNode:
             y_m=t.y_m,
             goal_tol_m=t.goal_tol_m,
             is_safe_site=t.is_safe_site,
+            heading_rad=t.heading_rad,
+            heading_tol_rad=t.heading_tol_rad,
             attempt=t.attempt,
             planner=t.planner,
         )

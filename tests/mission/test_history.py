@@ -319,7 +319,7 @@ def test_a_version_2_database_gains_the_history_table(tmp_path) -> None:
     conn.commit()
     conn.close()
     db = Database(path)
-    assert db.schema_version() == len(MIGRATIONS) == 4
+    assert db.schema_version() == len(MIGRATIONS) == 5
     row = SampleRow(
         "m-old", 1.5, x=1.0, wheel_speed_mps=(1.0, 2.0, 3.0, 4.0), u=(0.1, 0.2, 0.3, 0.4), mode="RUN"
     )
