@@ -48,7 +48,7 @@ def register(commands: Any, groups: dict[str, Any]) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, help="Q-table .npz (default: the shipped artifact of the profile)")
     p.add_argument("--n-envs", type=int, default=1024, help="environments stepped together")
-    p.add_argument("--variant", default="Full", help="table 7 variant to train")
+    p.add_argument("--variant", default="Full", help="table 9 variant to train")
     p.add_argument(
         "--eval-episodes", type=int, help="greedy evaluation of the result (default: the profile's)"
     )
@@ -64,7 +64,7 @@ def register(commands: Any, groups: dict[str, Any]) -> None:
     p.add_argument("--qtable", type=Path, help="table to evaluate (default: the shipped one of the profile)")
     p.add_argument("--episodes", type=int, help="evaluation episodes (default: the profile's, 1000)")
     p.add_argument("--seed", type=int, default=1, help="seed of the evaluation goal set")
-    p.add_argument("--mode", choices=MODES, default="FullExecution", help="execution logic (table 8)")
+    p.add_argument("--mode", choices=MODES, default="FullExecution", help="execution logic (table 10)")
     p.add_argument("--no-baseline", action="store_true", help="skip the classical baseline")
     p.add_argument("--plot", type=Path, help="write a PNG of a few trajectories here")
     p.add_argument("--json", action="store_true")
@@ -85,18 +85,22 @@ def register(commands: Any, groups: dict[str, Any]) -> None:
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_bench)
 
-    p = groups["experiment"].add_parser("planner", help="tables 3, 7 and 8 of the paper")
+    p = groups["experiment"].add_parser("planner", help="tables 2, 9 and 10 of the paper")
     p.add_argument("--profile")
-    p.add_argument("--runs", type=int, default=30, help="table 3: independent runs")
-    p.add_argument("--seeds", type=int, default=3, help="table 7: training seeds per variant")
+    p.add_argument("--runs", type=int, default=30, help="table 2: independent runs")
+    p.add_argument("--seeds", type=int, default=3, help="table 9: training seeds per variant")
     p.add_argument("--episodes", type=int, help="training episodes per run (default: the profile's)")
     p.add_argument("--eval-episodes", type=int, help="evaluation episodes per run (default: the profile's)")
     p.add_argument("--eval-seed", type=int, default=1)
     p.add_argument("--n-envs", type=int, default=1024)
     p.add_argument("--jobs", type=int, default=1, help="training runs in parallel processes")
-    p.add_argument("--tables", default="table3,table7,table8", help="comma-separated subset")
-    p.add_argument("--variants", help="table 7: comma-separated subset of the variants")
-    p.add_argument("--qtable", type=Path, help="table 8: the frozen table (default: the shipped one)")
+    p.add_argument(
+        "--tables",
+        default="table2,table9,table10",
+        help="comma-separated subset (the older names table3, table7, table8 still work)",
+    )
+    p.add_argument("--variants", help="table 9: comma-separated subset of the variants")
+    p.add_argument("--qtable", type=Path, help="table 10: the frozen table (default: the shipped one)")
     p.add_argument("--out", type=Path, help="also write <out>.json and <out>.md")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_experiment)
@@ -323,11 +327,12 @@ def _bench(args: argparse.Namespace) -> int:
 
 
 def _experiment(args: argparse.Namespace) -> int:
-    from services.planner.experiments import markdown, run_experiments
+    from services.planner.experiments import TABLE_ALIASES, TABLES, markdown, run_experiments
 
     profile = args.profile or _default_profile()
-    tables = tuple(t.strip() for t in args.tables.split(",") if t.strip())
-    unknown = set(tables) - {"table3", "table7", "table8"}
+    names = (t.strip() for t in args.tables.split(",") if t.strip())
+    tables = tuple(TABLE_ALIASES.get(t, t) for t in names)
+    unknown = set(tables) - set(TABLES)
     if unknown:
         raise BadInput(f"goalreach experiment planner: unknown tables {', '.join(sorted(unknown))}")
     variants = [v.strip() for v in args.variants.split(",")] if args.variants else None

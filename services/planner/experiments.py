@@ -1,13 +1,13 @@
-"""The planner's experiments: table 3 (repeated runs), table 7 (retrained variants), table 8 (execution
+"""The planner's experiments: table 2 (repeated runs), table 9 (retrained variants), table 10 (execution
 modes); the training-speed and decision-latency benchmark is :mod:`services.planner.bench`.
 
-* Table 3: ``runs`` independent runs; run i trains with seed i and is scored on the evaluation set of seed
+* Table 2: ``runs`` independent runs; run i trains with seed i and is scored on the evaluation set of seed
   ``eval_seed + i``. Reported per metric: mean, standard deviation (n - 1), variance and the 95% confidence
   interval of the mean (Student t).
-* Table 7: every variant of :data:`variants.VARIANTS` retrained from scratch with the same budget for
+* Table 9: every variant of :data:`variants.VARIANTS` retrained from scratch with the same budget for
   ``seeds`` training seeds, each scored with its own execution logic on the same fixed evaluation set
   (``eval_seed``); mean and standard deviation across seeds.
-* Table 8: one frozen table (the shipped one by default) under the four execution modes on that fixed set,
+* Table 10: one frozen table (the shipped one by default) under the four execution modes on that fixed set,
   with the share of decision steps where hysteresis, zero-lock or either changed the raw greedy action.
 """
 
@@ -34,10 +34,15 @@ from shared.params import Params, PlannerParams, load_params
 
 log = logging.getLogger(__name__)
 
+# The experiments, named by the paper's table numbers (its captions' order).
+TABLES = ("table2", "table9", "table10")
+# Their names in the older count of this repository, still accepted by ``--tables``.
+TABLE_ALIASES = {"table3": "table2", "table7": "table9", "table8": "table10"}
+
 
 @dataclass(frozen=True)
 class ExecutionMode:
-    """A table 8 execution logic: which policy-side mechanisms act on the frozen table."""
+    """A table 10 execution logic: which policy-side mechanisms act on the frozen table."""
 
     hysteresis: bool
     zero_lock: bool
@@ -66,7 +71,7 @@ GOVERNOR_MODES = ("QPlusGovernorsOnly", "FullWithoutGovernors")
 
 
 def modes_for(p: PlannerParams) -> list[str]:
-    """The table 8 modes of a profile: the paper's four, plus the governor modes where it has governors."""
+    """The table 10 modes of a profile: the paper's four, plus the governor modes where it has governors."""
     has = p.stop_governor or p.turn_governor
     return [m for m in EXECUTION_MODES if has or m not in GOVERNOR_MODES]
 
@@ -161,7 +166,7 @@ def _map(specs: list[RunSpec], jobs: int, progress: Callable[[str], None] | None
     return out
 
 
-def table3(
+def table2(
     profile: str, runs: int, episodes: int, eval_episodes: int, eval_seed: int, n_envs: int, jobs: int,
     progress: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:  # fmt: skip
@@ -177,7 +182,7 @@ def table3(
     }
 
 
-def table7(
+def table9(
     profile: str, seeds: int, episodes: int, eval_episodes: int, eval_seed: int, n_envs: int, jobs: int,
     variants: list[str] | None = None, progress: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:  # fmt: skip
@@ -208,7 +213,7 @@ def table7(
     }
 
 
-def table8(params: Params, policy: GreedyPolicy, eval_episodes: int, eval_seed: int) -> dict[str, Any]:
+def table10(params: Params, policy: GreedyPolicy, eval_episodes: int, eval_seed: int) -> dict[str, Any]:
     rows = {}
     for mode in modes_for(params.planner):
         side = EXECUTION_MODES[mode].side(params.planner)
@@ -232,7 +237,7 @@ def run_experiments(
     n_envs: int = 1024,
     jobs: int = 1,
     qtable: Path | None = None,
-    tables: tuple[str, ...] = ("table3", "table7", "table8"),
+    tables: tuple[str, ...] = TABLES,
     variants: list[str] | None = None,
     progress: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
@@ -246,14 +251,14 @@ def run_experiments(
         "eval_episodes": eval_episodes,
         "eval_seed": eval_seed,
     }
-    if "table3" in tables:
-        out["table3"] = table3(profile, runs, episodes, eval_episodes, eval_seed, n_envs, jobs, progress)
-    if "table7" in tables:
-        out["table7"] = table7(
+    if "table2" in tables:
+        out["table2"] = table2(profile, runs, episodes, eval_episodes, eval_seed, n_envs, jobs, progress)
+    if "table9" in tables:
+        out["table9"] = table9(
             profile, seeds, episodes, eval_episodes, eval_seed, n_envs, jobs, variants, progress
         )
-    if "table8" in tables:
-        out["table8"] = table8(params, load_policy(params, qtable), eval_episodes, eval_seed)
+    if "table10" in tables:
+        out["table10"] = table10(params, load_policy(params, qtable), eval_episodes, eval_seed)
     out["wall_s"] = time.perf_counter() - started
     return out
 
@@ -278,47 +283,47 @@ def markdown(result: dict[str, Any]) -> str:
         f"Profile `{result['profile']}`, {result['episodes']} training episodes, "
         f"{result['eval_episodes']} evaluation episodes."
     ]
-    if "table3" in result:
-        t3 = result["table3"]
+    if "table2" in result:
+        t2 = result["table2"]
         lines = [
-            f"\n### Table 3: {t3['runs']} independent runs",
+            f"\n### Table 2: {t2['runs']} independent runs",
             "",
             "| metric | mean +/- std | variance | 95% CI |",
             "|---|---|---|---|",
         ]
-        for key, s in t3["stats"].items():
+        for key, s in t2["stats"].items():
             lines.append(
                 f"| {key} | {_fmt(s['mean'])} +/- {_fmt(s['std'])} | {_fmt(s['variance'])} "
                 f"| [{_fmt(s['ci95_low'])}, {_fmt(s['ci95_high'])}] |"
             )
         parts.append("\n".join(lines))
-    if "table7" in result:
-        t7 = result["table7"]
+    if "table9" in result:
+        t9 = result["table9"]
         head = "| variant | " + " | ".join(TABLE_METRICS) + " |"
         lines = [
-            f"\n### Table 7: variants retrained ({t7['seeds']} seeds each, mean +/- std)",
+            f"\n### Table 9: variants retrained ({t9['seeds']} seeds each, mean +/- std)",
             "",
             head,
             "|---" * (len(TABLE_METRICS) + 1) + "|",
         ]
-        for name, row in t7["rows"].items():
+        for name, row in t9["rows"].items():
             cells = [f"{_fmt(row[k]['mean'])} +/- {_fmt(row[k]['std'], 2)}" for k in TABLE_METRICS]
             lines.append(f"| {name} | " + " | ".join(cells) + " |")
         parts.append("\n".join(lines))
-    if "table8" in result:
-        t8 = result["table8"]
+    if "table10" in result:
+        t10 = result["table10"]
         keys: tuple[str, ...] = (*TABLE_METRICS, "hysteresis_active_pct", "zero_lock_active_pct")
         if any(row.get("stop_governor_active_pct") or row.get("turn_governor_active_pct")
-               for row in t8["rows"].values()):  # fmt: skip
+               for row in t10["rows"].values()):  # fmt: skip
             keys = (*keys, "stop_governor_active_pct", "turn_governor_active_pct")
         keys = (*keys, "any_modified_pct")
         lines = [
-            f"\n### Table 8: one frozen table, {len(t8['rows'])} execution modes",
+            f"\n### Table 10: one frozen table, {len(t10['rows'])} execution modes",
             "",
             "| mode | " + " | ".join(keys) + " |",
             "|---" * (len(keys) + 1) + "|",
         ]
-        for mode, row in t8["rows"].items():
+        for mode, row in t10["rows"].items():
             lines.append(f"| {mode} | " + " | ".join(_fmt(row[k]) for k in keys) + " |")
         parts.append("\n".join(lines))
     return "\n".join(parts) + "\n"

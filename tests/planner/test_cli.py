@@ -99,19 +99,26 @@ def test_experiment_planner_small_run_has_all_three_tables(tmp_path, capsys) -> 
     ]
     argv += ["--variants", "Full,NoZeroLock", "--out", str(tmp_path / "exp"), "--json"]
     d = run_json(capsys, argv)
-    assert d["table3"]["runs"] == 2
-    assert set(d["table3"]["stats"]["position_rmse_m"]) >= {
+    assert d["table2"]["runs"] == 2
+    assert set(d["table2"]["stats"]["position_rmse_m"]) >= {
         "mean",
         "std",
         "variance",
         "ci95_low",
         "ci95_high",
     }
-    assert set(d["table7"]["rows"]) == {"Full", "NoZeroLock"}
-    assert set(d["table8"]["rows"]) == {"FullExecution", "QOnly", "QPlusHysteresisOnly", "QPlusZeroLockOnly"}
-    assert d["table8"]["rows"]["QOnly"]["any_modified_pct"] == 0.0
-    assert "### Table 7" in (tmp_path / "exp.md").read_text()
-    assert json.loads((tmp_path / "exp.json").read_text())["table3"]["runs"] == 2
+    assert set(d["table9"]["rows"]) == {"Full", "NoZeroLock"}
+    assert set(d["table10"]["rows"]) == {"FullExecution", "QOnly", "QPlusHysteresisOnly", "QPlusZeroLockOnly"}
+    assert d["table10"]["rows"]["QOnly"]["any_modified_pct"] == 0.0
+    assert "### Table 9" in (tmp_path / "exp.md").read_text()
+    assert json.loads((tmp_path / "exp.json").read_text())["table2"]["runs"] == 2
+
+
+def test_experiment_planner_still_accepts_the_older_table_names(capsys) -> None:
+    argv = ["experiment", "planner", "--profile", "paper", "--tables", "table8", "--eval-episodes", "5"]
+    d = run_json(capsys, [*argv, "--json"])
+    assert "table10" in d and "table8" not in d and "table2" not in d and "table9" not in d
+    assert d["table10"]["eval_episodes"] == 5
 
 
 @pytest.mark.slow
