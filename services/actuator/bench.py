@@ -1,4 +1,4 @@
-"""Tracking bench of the paper's tables 9 and 10: four wheel controllers on the simulated robot, no bus.
+"""Tracking bench of the paper's tables 12 and 13: four wheel controllers on the simulated robot, no bus.
 
 Controllers (same measurement pipeline: measured rim speed through the same first-order low-pass):
 
@@ -19,11 +19,11 @@ The RAC's barrier needs E and O; the bench uses a fixed safety circle with E / O
 Metrics, on the noise-free rim speeds (the sensor noise still enters through the controllers):
 side speed = mean of a side's two rim speeds; body v = (v_R + v_L) / 2, omega = (v_R - v_L) / B (nominal B).
 
-Table 9 (on the profile): side RMSE (both sides pooled), linear RMSE, angular RMSE, max |side error|,
+Table 12 (on the profile): side RMSE (both sides pooled), linear RMSE, angular RMSE, max |side error|,
 overshoot (largest overrun of the reference, in the direction of the preceding ramp, over the holds that
 follow a ramp), steady-state error (mean |side error| where the side reference has been constant >= 2 s).
 
-Table 10 (on the step, side speeds averaged over both sides): peak time (time of the maximum, from the step
+Table 13 (on the step, side speeds averaged over both sides): peak time (time of the maximum, from the step
 start), maximum overshoot (max speed minus the final reference, >= 0), settling time (from the step start
 until the speed stays within +-0.01 m/s of the final reference; null if it never does), steady-state error
 (mean |error| over the last 3 s of the hold).
@@ -75,7 +75,7 @@ def planner_profile(seed: int, seconds: float, params: Params, dt_s: float = 0.0
     """Planner-like (v, omega): a kinematic goal-reaching heuristic on the planner's action limits."""
     pl = params.planner
     rng = np.random.default_rng(seed)
-    planner_dt_s = params.planner.dt_s  # the planner's period (table 2), not a copy of it
+    planner_dt_s = params.planner.dt_s  # the planner's period (table 3), not a copy of it
     n_plan = round(seconds / planner_dt_s)
     v_plan, w_plan = np.zeros(n_plan), np.zeros(n_plan)
     x = y = th = 0.0
@@ -282,7 +282,7 @@ def _constant_for(ref: Array, dt_s: float) -> Array:
 
 
 def profile_metrics(run: Run, track_m: float, dt_s: float = 0.01) -> dict[str, float]:
-    """Table 9's metrics of one run along the planner-like profile."""
+    """Table 12's metrics of one run along the planner-like profile."""
     side = sides(run.rim)
     side_ref = sides(run.wheel_ref)
     err = side - side_ref
@@ -319,7 +319,7 @@ def profile_metrics(run: Run, track_m: float, dt_s: float = 0.01) -> dict[str, f
 
 
 def step_metrics(run: Run, start_s: float, dt_s: float = 0.01) -> dict[str, float | None]:
-    """Table 10's metrics of one run along the step profile."""
+    """Table 13's metrics of one run along the step profile."""
     speed = sides(run.rim).mean(axis=1)
     final = float(run.wheel_ref[-1].mean())
     t = run.t_s - start_s
@@ -353,7 +353,7 @@ def bench_tracking(
     seed: int = EVAL_SEED,
     pi_gains: tuple[float, float] | None = None,
 ) -> dict[str, Any]:
-    """Tables 9 and 10 for the four controllers on ``terrain``; PNG plots into ``plots`` when given."""
+    """Tables 12 and 13 for the four controllers on ``terrain``; PNG plots into ``plots`` when given."""
     if terrain not in TERRAINS:
         raise BenchError(f"unknown terrain {terrain!r}; expected one of {', '.join(TERRAINS)}")
     tuning = tune_pi(params, seconds) if pi_gains is None else {"kp": pi_gains[0], "ki": pi_gains[1]}

@@ -91,7 +91,7 @@ Progress per epoch with rate and time left goes to stderr; --resume continues af
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_eval_ffmap)
 
-    p = groups["bench"].add_parser("tracking", help="tables 9 and 10: FF, FB, FF+FB and a tuned PI")
+    p = groups["bench"].add_parser("tracking", help="tables 12 and 13: FF, FB, FF+FB and a tuned PI")
     p.add_argument("--terrain", choices=TERRAINS, default="asphalt")
     p.add_argument("--seconds", type=float, default=90.0, help="length of the planner-like profile")
     p.add_argument("--seed", type=int, default=1, help="seed of the evaluation profile")

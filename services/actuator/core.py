@@ -15,7 +15,7 @@ tick (100 Hz).
 - Before the first command: v_d = 0 and no barrier term (E, O unknown), i.e. hold still.
 - The command is clipped to the admissible [-1, 1].
 
-``mode`` selects the controllers of the paper's table 9: ``ff_fb`` (the paper's), ``ff_only``, ``fb_only``.
+``mode`` selects the controllers of the paper's table 12: ``ff_fb`` (the paper's), ``ff_only``, ``fb_only``.
 """
 
 from __future__ import annotations

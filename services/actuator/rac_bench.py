@@ -28,7 +28,7 @@ Each controller runs the step with the sensor-noise seeds SEED .. SEED + repeats
 table gives the mean and standard deviation over them: with overshoots no larger than the noise ripple, one
 seed's peak time can land anywhere in the hold.
 
-On the evaluation profile the bench also reports the side RMSE and table 9's steady-state error of every
+On the evaluation profile the bench also reports the side RMSE and table 12's steady-state error of every
 controller, so a reader sees whether a step result carries over to planner-like references.
 """
 

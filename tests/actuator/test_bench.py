@@ -1,4 +1,4 @@
-"""The tracking bench (tables 9 and 10): references, metrics, determinism, and the issue's targets."""
+"""The tracking bench (tables 12 and 13): references, metrics, determinism, and the issue's targets."""
 
 from __future__ import annotations
 
@@ -22,7 +22,7 @@ from services.actuator.ffmap import load_maps
 from shared.params import load_params
 
 PARAMS = load_params("paper")
-TABLE9 = (
+TABLE12 = (
     "side_rmse_mps",
     "linear_rmse_mps",
     "angular_rmse_radps",
@@ -30,7 +30,7 @@ TABLE9 = (
     "overshoot_mps",
     "steady_state_error_mps",
 )
-TABLE10 = ("peak_time_s", "max_overshoot_mps", "settling_time_s", "steady_state_error_mps")
+TABLE13 = ("peak_time_s", "max_overshoot_mps", "settling_time_s", "steady_state_error_mps")
 
 
 def test_planner_profile_respects_the_planners_limits() -> None:
@@ -90,9 +90,9 @@ def test_bench_reports_every_metric_and_is_deterministic(maps) -> None:
     assert a == b
     assert set(a["controllers"]) == set(CONTROLLERS)
     for name, m in a["controllers"].items():
-        for key in TABLE9:
+        for key in TABLE12:
             assert math.isfinite(m[key]), f"{name}: {key} = {m[key]}"
-        assert set(m["step"]) == set(TABLE10)
+        assert set(m["step"]) == set(TABLE13)
 
 
 @pytest.mark.slow

@@ -74,7 +74,7 @@ def test_before_any_command_the_wheels_are_held_still_without_a_barrier() -> Non
     assert not out.barrier_saturated
 
 
-def test_modes_select_the_terms_of_table_9() -> None:
+def test_modes_select_the_terms_of_table_12() -> None:
     maps = tiny_maps()
     outs = {}
     for mode in ("ff_fb", "ff_only", "fb_only"):
