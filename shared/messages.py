@@ -50,7 +50,7 @@ Epoch = Annotated[
 ]
 
 
-# The goal tolerance of a mission when it names none: the paper's goalTol (table 2), one constant for every
+# The goal tolerance of a mission when it names none: the paper's goalTol (table 3), one constant for every
 # message, model and core that needs a default (the planner's profile keeps its own, trained value).
 DEFAULT_GOAL_TOL_M = 0.10
 
@@ -58,7 +58,7 @@ DEFAULT_GOAL_TOL_M = 0.10
 class PlannerChoice(StrEnum):
     """Which goal-reaching planner runs (README "Planners"): names a user can pick, never a profile file."""
 
-    PAPER = "paper"  # the paper's Q-learning planner: its table, hysteresis and zero-lock (table 2 profile)
+    PAPER = "paper"  # the paper's Q-learning planner: its table, hysteresis and zero-lock (table 3 profile)
     GOVERNED = "governed"  # ours: the Q-table retrained with the stopping and turn governors
     BASELINE = "baseline"  # classical move-to-pose under the same limits (services/planner/baseline.py)
 

@@ -25,7 +25,7 @@ class _Group(BaseModel):
 
 
 class PlannerParams(_Group):
-    """Table 2: constraints and parameters of the Q-learning planner."""
+    """Table 3: constraints and parameters of the Q-learning planner."""
 
     dt_s: float = Field(0.05, gt=0)
     episodes: int = Field(30000, gt=0)

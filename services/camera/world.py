@@ -56,7 +56,7 @@ class KeepOut:
 
 
 def default_keep_out(margin_m: float = 4.0) -> KeepOut:
-    """Both field sequences of the paper (tables 6 and 7) and their safe sites, plus ``margin_m``.
+    """Both field sequences of the paper (tables 7 and 8) and their safe sites, plus ``margin_m``.
 
     The margin holds the robot's footprint (3 m wide, the camera 1 m ahead of the body centre) and its
     turns in place at the goals clear of any structure.

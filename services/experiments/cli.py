@@ -91,7 +91,7 @@ def register(commands: Any, groups: dict[str, Any]) -> None:
 
     p = groups["experiment"].add_parser(
         "field",
-        help="the paper's field sequence of table 6 or 7",
+        help="the paper's field sequence of table 7 or 8",
         description="The paper's field goal sequence on asphalt or soft soil, with its fault, side by side "
         "with the paper's numbers.",
         epilog=FIELD_EPILOG,

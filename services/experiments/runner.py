@@ -391,7 +391,7 @@ def summarize(spec: Spec, record: Record, wall_s: float, mission_id: str) -> dic
 
 
 def field_table(result: dict[str, Any], paper: Any) -> str:
-    """A markdown table in the shape of the paper's tables 6 and 7, with the paper's finals beside ours."""
+    """A markdown table in the shape of the paper's tables 7 and 8, with the paper's finals beside ours."""
     lines = [
         "| Goal | Goal (x_g, y_g) | Final (x, y), ours | error (m) | Final (x, y), paper |",
         "|---|---|---|---|---|",

@@ -1,4 +1,4 @@
-"""The paper's field goal sequences (tables 6 and 7) and goal-list parsing."""
+"""The paper's field goal sequences (tables 7 and 8) and goal-list parsing."""
 
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ class FieldSequence:
 
 
 FIELD = {
-    # Table 6: asphalt, fault injected at goal 5, then the safe area.
+    # Table 7: asphalt, fault injected at goal 5, then the safe area.
     "asphalt": FieldSequence(
         "asphalt",
         ((-3.0, 6.0), (3.0, 9.0), (-3.0, 12.0), (3.0, 15.0), (-3.0, 18.0)),
@@ -31,7 +31,7 @@ FIELD = {
         ),
         paper_rmse_m=0.0317,
     ),
-    # Table 7: soft soil, fault injected at goal 6, then the safe area.
+    # Table 8: soft soil, fault injected at goal 6, then the safe area.
     "soft": FieldSequence(
         "soft",
         ((3.0, 3.0), (-3.0, 6.0), (3.0, 9.0), (-3.0, 12.0), (3.0, 15.0), (-3.0, 18.0)),

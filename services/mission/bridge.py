@@ -570,7 +570,7 @@ class Bridge:
     def _sampled_mission(self) -> MissionRecord | None:
         """The mission the history is taken for: the live one; or, none being live, a completed one whose
         brake is still going on. A fault on arrival at the last goal completes the mission and then brakes
-        and returns to the safe site (the paper's tables 6 and 7): that return is part of the mission's
+        and returns to the safe site (the paper's tables 7 and 8): that return is part of the mission's
         story, up to the robot at rest awaiting an acknowledge (one sample of that, then no more)."""
         live = self._live()
         if live is not None:

@@ -4,7 +4,7 @@ The demo starts a router on a free loopback port and every service (robot, local
 supervisor, mission) as separate processes, logging to files under ``runs/demo-<time>/``. When all of them
 hold their liveliness tokens it submits the paper's asphalt sequence through the mission service's HTTP
 API with a pose fault (a 0.5 m jump for 0.25 s) that fires on arrival at goal 5, the last, so the supervisor
-brakes there and the robot returns to the safe site, as in the paper's table 6. It prints the
+brakes there and the robot returns to the safe site, as in the paper's table 7. It prints the
 dashboard's URL (with the API token in the fragment, so the page's buttons work), logs each goal as it
 ends, and prints the results table when the robot rests at the safe site. Then the stack keeps running for
 the dashboard until Ctrl-C (``--exit-at-end`` stops it at once). Ctrl-C stops everything at any time.

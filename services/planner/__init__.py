@@ -1,11 +1,11 @@
-"""The tabular Q-learning motion planner (paper section 2, tables 2, 3, 7 and 8).
+"""The tabular Q-learning motion planner (paper section 2, tables 2, 3, 9 and 10).
 
 Pure core, each equation written once over the SCALAR / VECTOR backends of :mod:`~services.planner.ops`:
 :mod:`~services.planner.features` (eq. 2-4), :mod:`~services.planner.kinematics` (eq. 5),
 :mod:`~services.planner.reward` (eq. 7-11), :mod:`~services.planner.policy_side` (the paper's hysteresis and
 zero-lock), :mod:`~services.planner.governors` (ours), :mod:`~services.planner.decision` (the greedy decision
 and the order of the mechanisms), :mod:`~services.planner.episodes` (transition, termination, environments),
-:mod:`~services.planner.variants` (table 7), :mod:`~services.planner.policy` (the frozen policy and the
+:mod:`~services.planner.variants` (table 9), :mod:`~services.planner.policy` (the frozen policy and the
 service's planner core), :mod:`~services.planner.tables` (the shipped Q-tables) and
 :mod:`~services.planner.baseline` (a classical move-to-pose controller). Offline jobs:
 :mod:`~services.planner.trainer`, :mod:`~services.planner.evaluate`, :mod:`~services.planner.experiments`,

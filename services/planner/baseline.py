@@ -4,7 +4,7 @@ Move-to-pose / pure-pursuit style (PythonRobotics' ``move_to_pose`` with the fin
 the task has no goal heading): steer the heading error e to zero with a rate that can still stop at e = 0
 under the angular-acceleration limit, drive forward only when roughly facing the goal, with a speed that can
 still stop at the goal under the deceleration limit, and slow down in proportion to cos(e). The desired
-(v, omega) are reached through accelerations clipped to table 2's limits, so the baseline obeys exactly the
+(v, omega) are reached through accelerations clipped to table 3's limits, so the baseline obeys exactly the
 same speed and acceleration bounds as the Q-learning planner and runs through the same equation 5 and the
 same "reached, then brake to rest" logic in :func:`evaluate.rollout`.
 """
@@ -30,7 +30,7 @@ class MoveToPoseGains:
 
 
 class MoveToPose:
-    """Continuous accelerations toward a move-to-pose (v_d, omega_d), within the limits of table 2."""
+    """Continuous accelerations toward a move-to-pose (v_d, omega_d), within the limits of table 3."""
 
     def __init__(self, params: PlannerParams, gains: MoveToPoseGains | None = None) -> None:
         self.p = params

@@ -66,7 +66,7 @@ def apply_policy_side(
     ``v`` are needed for it).
 
     A mechanism is *active* on a step when its condition holds and it changed what the raw greedy action
-    would have done (what tables 7 and 8 count); a later mechanism takes the earlier one's output as its
+    would have done (what tables 9 and 10 count); a later mechanism takes the earlier one's output as its
     input. ``adm``: :func:`~services.planner.governors.admissible` of the same (d, e, v, w), when the
     caller has computed it already (the governors then reuse its rows instead of computing them again).
     """

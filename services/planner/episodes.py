@@ -4,7 +4,7 @@ environments in the Gymnasium shape.
 =============  ==========================================================================  =============
 state          binned (d, e, v, omega), flattened to one integer (``Bins.index``, eq. 3)    m, rad, m/s,
                                                                                               rad/s
-action         index into the 3 x 3 grid {a_v} x {a_omega} of table 2 (eq. 4)               m/s^2, rad/s^2
+action         index into the 3 x 3 grid {a_v} x {a_omega} of table 3 (eq. 4)               m/s^2, rad/s^2
 transition     the policy-side logic, then equation 5 (:func:`transition`)
 episode end    reached (d_{t+1} <= goalTol), failure (left the [-b, b]^2 workspace), timeout
                (:func:`termination`); all three terminal

@@ -1,4 +1,4 @@
-"""Greedy evaluation of the planner on a fixed, seeded goal set (paper tables 3, 7 and 8), and the metrics.
+"""Greedy evaluation of the planner on a fixed, seeded goal set (paper tables 2, 9 and 10), and the metrics.
 
 Protocol (decisions; the paper gives only evalEpisodes = 1000 and a "fixed evaluation-goal set"):
 
@@ -24,7 +24,7 @@ heading_flips              reversals of the turning direction: sign changes of o
                            |omega| <= omega_db
 tv_omega_radps             total variation sum_t |omega_{t+1} - omega_t| over the episode
 near_goal_osc_radps        the same total variation restricted to d <= near_goal_m (1 m), braking included
-violations                 steps (all episodes) breaking a limit of table 2: |v|, |omega| outside their
+violations                 steps (all episodes) breaking a limit of table 3: |v|, |omega| outside their
                            bounds, |dv/dt| > a_v, |domega/dt| > a_omega (except the documented zero-lock
                            clamp), or a position outside the workspace
 hysteresis_active_pct      percent of decision steps where hysteresis changed the raw greedy action

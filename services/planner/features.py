@@ -187,13 +187,13 @@ def _grids(p: PlannerParams) -> tuple[PlannerParams, Levels, Levels]:
 
 
 def a_v_levels(p: PlannerParams) -> Levels:
-    """The linear-acceleration levels {a_v} of table 2, ascending."""
+    """The linear-acceleration levels {a_v} of table 3, ascending."""
     hit = _GRIDS.get(id(p))
     return (hit if hit is not None and hit[0] is p else _grids(p))[1]
 
 
 def a_w_levels(p: PlannerParams) -> Levels:
-    """The angular-acceleration levels {a_omega} of table 2, ascending."""
+    """The angular-acceleration levels {a_omega} of table 3, ascending."""
     hit = _GRIDS.get(id(p))
     return (hit if hit is not None and hit[0] is p else _grids(p))[2]
 

@@ -127,7 +127,7 @@ class Goal:
 
 
 class Controller(Protocol):
-    """What :class:`PlannerCore` runs: one decision per state, under the planner's limits (table 2)."""
+    """What :class:`PlannerCore` runs: one decision per state, under the planner's limits (table 3)."""
 
     params: PlannerParams
 

@@ -84,7 +84,7 @@ def bounded_brake(ops: Ops, w: Any, p: PlannerParams) -> Any:
 def hysteresis(ops: Ops, a_w: Any, e: Any, w: Any, p: PlannerParams) -> tuple[Any, Any]:
     """a_omega = 0 when |e_t| < e_db and |omega_t| < omega_db; returns (a_omega, active).
 
-    *Active*: the condition holds and it changed the action (what tables 7 and 8 count).
+    *Active*: the condition holds and it changed the action (what tables 9 and 10 count).
     """
     hold = aligned(ops, e, p) & (ops.abs(w) < p.omega_db_radps)
     return ops.where(hold, 0.0, a_w), hold & (a_w != 0.0)

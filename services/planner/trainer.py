@@ -1,4 +1,4 @@
-"""Offline tabular Q-learning of the planner (paper section 2, eqs. 12-14, table 2).
+"""Offline tabular Q-learning of the planner (paper section 2, eqs. 12-14, table 3).
 
 :func:`train` runs many episodes at once in numpy (:class:`~services.planner.episodes.BatchEnv`): each step
 picks epsilon-greedy actions (eq. 14) for every environment, steps them all, and applies the TD update of

@@ -1,8 +1,8 @@
-"""The planner designs of the paper's table 7 (section 2's ablations): which reward terms (eq. 8-9) each
+"""The planner designs of the paper's table 9 (section 2's ablations): which reward terms (eq. 8-9) each
 trains with and which policy-side mechanisms act, plus our governor ablations.
 
 "Hysteresis" is the a_omega clamp *and* its spin penalty r_hyst (k_ws is "Hys. spin penalty gain" in table
-2), so NoHysteresis drops both; the reward ablations keep the run-time mechanisms (services/planner/README.md,
+3), so NoHysteresis drops both; the reward ablations keep the run-time mechanisms (services/planner/README.md,
 "Decisions").
 """
 
@@ -22,7 +22,7 @@ POTENTIAL = frozenset(TASK_TERMS) | {"theta", "goal", "rest"}
 
 @dataclass(frozen=True)
 class Variant:
-    """A planner design for table 7: the reward terms it trains with and its policy-side logic."""
+    """A planner design for table 9: the reward terms it trains with and its policy-side logic."""
 
     name: str
     terms: frozenset[str] = frozenset(ALL_TERMS)
@@ -78,7 +78,7 @@ GOVERNOR_VARIANTS = ("NoGovernors", "NoStopGovernor", "NoTurnGovernor")
 
 
 def variants_for(p: PlannerParams) -> list[str]:
-    """The table 7 variants of a profile: the paper's eight, plus the governor ablations that differ from
+    """The table 9 variants of a profile: the paper's eight, plus the governor ablations that differ from
     Full and from each other for it (none for the paper's profile)."""
     names = [name for name in VARIANTS if name not in GOVERNOR_VARIANTS]
     if p.stop_governor or p.turn_governor:

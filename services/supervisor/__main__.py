@@ -29,7 +29,7 @@ def main(argv: list[str] | None = None) -> int:
         return ExitCode.BAD_INPUT
 
     path = state_file(settings.state_dir, settings.robot_id) if settings.state_dir is not None else None
-    # The goal time budget needs the planner's speed limits (table 2).
+    # The goal time budget needs the planner's speed limits (table 3).
     limits = (params.planner.v_max_mps, params.planner.omega_max_radps)
     core = Supervisor(params.supervisor, limits)
     if path is not None and path.exists():

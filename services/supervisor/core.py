@@ -128,7 +128,7 @@ LOCALIZATION_FAULTS = frozenset(
 HOLD_FAULTS = frozenset({Reason.LOCALIZATION_RESET, Reason.ROBOT_RESTART, Reason.SUPERVISOR_RESTART})
 # Brakes that end in a hold under their own reason (never replaced by ``holding``).
 _OWN_HOLD = frozenset({Reason.HOLDING, Reason.SAFE_RETURN_FAILED})
-# The paper planner's v_max and omega_max (table 2), for the goal time budget when none are given.
+# The paper planner's v_max and omega_max (table 3), for the goal time budget when none are given.
 PAPER_LIMITS = (PlannerParams().v_max_mps, PlannerParams().omega_max_radps)
 Fault = tuple[Reason, str]
 SNAPSHOT_VERSION = 1  # a hold ("hold") was added later as an optional key: version-1 files still restore

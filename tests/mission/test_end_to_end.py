@@ -188,7 +188,7 @@ def test_demo_runs_to_the_results_table_in_lockstep(tmp_path) -> None:
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
     assert out.returncode == 0, out.stderr[-4000:]
     result = json.loads(out.stdout.strip().splitlines()[-1])
-    # The default fault fires on arrival at the last goal, as in the paper's tables 6 and 7: the mission
+    # The default fault fires on arrival at the last goal, as in the paper's tables 7 and 8: the mission
     # completes, the supervisor brakes on the faulty pose after it, and the robot returns to the safe site.
     assert result["state"] == "completed", result
     states = [g["state"] for g in result["mission"]["goals"]]

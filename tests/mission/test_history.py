@@ -120,7 +120,7 @@ def test_history_grows_only_while_live_and_is_kept_after_the_end(running) -> Non
 
 
 def test_the_brake_after_a_completed_mission_is_sampled_until_the_robot_rests(running) -> None:
-    """A fault on arrival at the last goal (the paper's tables 6 and 7): the mission completes, then the
+    """A fault on arrival at the last goal (the paper's tables 7 and 8): the mission completes, then the
     supervisor brakes and returns to the safe site under the same mission id; the history keeps that."""
     client, bridge, mid = running
     drive(bridge, mid, 40)

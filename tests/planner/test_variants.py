@@ -1,4 +1,4 @@
-"""The table 7 variants: the paper's eight designs, and our governor ablations only where they differ."""
+"""The table 9 variants: the paper's eight designs, and our governor ablations only where they differ."""
 
 from __future__ import annotations
 
