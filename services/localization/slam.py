@@ -284,6 +284,20 @@ def _rotation_angle(T: FloatArray) -> float:
     return float(np.arccos(np.clip((np.trace(T[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)))
 
 
+def correction_gap(
+    query_pose: FloatArray, query_verified: FloatArray, other_pose: FloatArray, other_verified: FloatArray
+) -> tuple[float, float]:
+    """How far a covisible keyframe's loop correction puts the query from the query's own (m, rad).
+
+    ``*_pose``: the keyframe's pose in the map before the loop; ``*_verified``: its pose against the loop
+    candidate. Moving the query with the covisible keyframe's correction (verified @ pose^-1) must land on
+    the query's own verified pose: the two keyframes then agree about the loop (covisibility-window check).
+    """
+    moved = other_verified @ _inverse(other_pose) @ query_pose
+    gap = _inverse(query_verified) @ moved
+    return float(np.linalg.norm(gap[:3, 3])), _rotation_angle(gap)
+
+
 def solve_local_ba(
     calib: StereoCalib,
     poses: FloatArray,
@@ -1286,10 +1300,7 @@ class StereoSLAM:
             found = self._verify(query, match.kf_id)
             if found is None:
                 continue
-            # The query's pose as the covisible keyframe's correction puts it, against its own verified pose.
-            moved = found.pose @ _inverse(other.pose) @ kf.pose
-            gap = _inverse(match.pose) @ moved
-            gap_m, gap_rad = float(np.linalg.norm(gap[:3, 3])), _rotation_angle(gap)
+            gap_m, gap_rad = correction_gap(kf.pose, match.pose, other.pose, found.pose)
             self.loop_agreement.append((kf.frame, other.frame, gap_m, gap_rad))
             if gap_m > p.loop_agree_m or gap_rad > p.loop_agree_rad:
                 self.counts["loops_disagreeing"] += 1
