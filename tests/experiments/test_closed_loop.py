@@ -49,6 +49,18 @@ def test_fault_free_mission_reaches_every_goal_without_braking(tmp_path) -> None
 
 
 @needs_stack
+def test_vision_in_the_loop_reaches_a_goal_from_rendered_frames(tmp_path) -> None:
+    # Every service a process, lockstep, the pose from the camera's rendered stereo pairs (not the stand-in).
+    r = experiment(
+        tmp_path, "--terrain", "asphalt", "--goals", "1.5,0", "--localization", "stereo", "--seed", "0"
+    )
+    assert r["localization"] == "stereo"
+    assert [g["status"] for g in r["goals"]] == ["reached"], r["modes"]
+    assert r["brakes"] == 0 and r["fault"] is None
+    assert r["goals"][0]["error_m"] <= 0.10 and r["rmse_truth_m"] is not None and r["rmse_truth_m"] <= 0.10
+
+
+@needs_stack
 def test_pose_fault_is_detected_at_once_and_the_robot_returns_to_the_safe_site(tmp_path) -> None:
     r = experiment(
         tmp_path,

@@ -182,6 +182,10 @@ def test_demo_runs_to_the_results_table_in_lockstep(tmp_path) -> None:
         str(port),
         "--goals",
         "2,0",  # one goal: the demo's whole path (fault on arrival, safe return) at a third of the time
+        # The stand-in: the demo's own path in 11 s instead of 91 s with the camera. Vision in the closed
+        # loop has its own, shorter test (tests/experiments/test_closed_loop.py).
+        "--localization",
+        "standin",
         "--out",
         str(tmp_path),
     ]
