@@ -189,8 +189,20 @@ def test_a_fault_after_the_mission_completed_can_be_acknowledged_through_the_api
         assert ack.status_code in (200, 202, 409), ack.text
         return ack.status_code != 409 or not svc.get("/api/v1/supervisor").json()["latched"]
 
-    wait_until(acknowledged, 30.0, "the acknowledge accepted (409 only while the robot still brakes)")
-    wait_until(lambda: not svc.get("/api/v1/supervisor").json()["latched"], 10.0, "released")
-    again = svc.post("/api/v1/missions", {"goals": [{"x": fake.x, "y": fake.y + 0.5}]})
-    assert again.status_code == 201, again.text
-    svc.post(f"/api/v1/missions/{again.json()['id']}/cancel")
+    # The fault lasts 0.25 robot s: an acknowledge inside it is followed by the pose jumping back, a second
+    # pose_jump that latches again (seen in CI: acknowledged at 54.75 s, latched again at 54.90 s). That is
+    # the supervisor doing its job; the operator acknowledges again, and then a new mission is accepted.
+    accepted: list[str] = []
+
+    def released_and_accepting() -> bool:
+        wait_until(acknowledged, 30.0, "the acknowledge accepted (409 only while the robot still brakes)")
+        if svc.get("/api/v1/supervisor").json()["latched"]:
+            return False
+        again = svc.post("/api/v1/missions", {"goals": [{"x": fake.x, "y": fake.y + 0.5}]})
+        assert again.status_code in (201, 409), again.text
+        if again.status_code == 201:
+            accepted.append(again.json()["id"])
+        return bool(accepted)
+
+    wait_until(released_and_accepting, 40.0, "released, and a new mission accepted")
+    svc.post(f"/api/v1/missions/{accepted[0]}/cancel")
