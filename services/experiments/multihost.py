@@ -68,7 +68,7 @@ import zenoh
 
 from services.deploy.init import Deployment, init, read_config
 from services.experiments import netns
-from services.experiments.chaos import Api, Observer, _path_after, _rest_time, acknowledge
+from services.experiments.chaos import Api, Observer, _path_after, _rest_time, _wait_moving, acknowledge
 from services.experiments.netns import Star
 from services.experiments.sequences import FIELD
 from services.experiments.timing import read_timing
@@ -578,19 +578,6 @@ class PartitionResult:
     notes: list[str] = field(default_factory=list)
 
 
-def _drive_until(obs: Observer, t_min: float, timeout_s: float) -> Any:
-    got: list[Any] = []
-
-    def moving() -> bool:
-        t = obs.last_truth()
-        if t is not None and t.stamp_s >= t_min and abs(t.v_mps) > 0.1:
-            got.append(t)
-            return True
-        return False
-
-    return got[-1] if obs.wait(moving, timeout_s) else None
-
-
 def run_partition(star: Star, dep: Deployment, spec: MultihostSpec) -> PartitionResult:
     """Take the compute host's link down while driving; brake, heal, latch, acknowledge, resume."""
     params = load_params("paper").supervisor
@@ -635,7 +622,7 @@ def run_partition(star: Star, dep: Deployment, spec: MultihostSpec) -> Partition
             bus.subscribe(Topic.WHEEL_CMD, on_cmd)
             bus.subscribe(Topic.COMMAND, on_command)
             mission_id = run.submit(_mission_body(spec, _goals(spec), "partition"))
-            at = _drive_until(obs, spec.partition_at_s, 60.0 * wall_per_robot_s + 60.0)
+            at = _wait_moving(obs, spec.partition_at_s, 60.0 * wall_per_robot_s + 60.0)
             if at is None:
                 raise MultihostError("the robot never drove")
             netns.set_link(star.hub, hub_if, up=False)
@@ -782,7 +769,7 @@ def run_restart(star: Star, dep: Deployment, spec: MultihostSpec) -> RestartResu
     try:
         with run.up() as (_bus, obs):
             mission_id = run.submit(_mission_body(spec, _goals(spec), "restart"))
-            at = _drive_until(obs, spec.partition_at_s, 60.0 * wall_per_robot_s + 60.0)
+            at = _wait_moving(obs, spec.partition_at_s, 60.0 * wall_per_robot_s + 60.0)
             if at is None:
                 raise MultihostError("the robot never drove")
             w_kill = time.monotonic()
