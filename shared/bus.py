@@ -105,6 +105,8 @@ class BusStats:
         # a slow handler delays every later message of that subscription (shared/metrics.py exports them).
         self.callback_s: dict[str, float] = {}
         self.callback_max_s: dict[str, float] = {}
+        # Stream subscriptions declared again after a silence (:class:`Resubscriber`), per topic.
+        self.redeclared: dict[str, int] = {}
         self._windows: list[tuple[str, ReplayWindow]] = []
         self._windows_lock = threading.Lock()
 
@@ -148,6 +150,7 @@ class BusStats:
             **self.drops(),
             "rejected": {reason: dict(table) for reason, table in self.rejected.items()},
             "publishers_forgotten": self.forgotten(),
+            "redeclared": dict(self.redeclared),
         }
 
 
@@ -271,11 +274,30 @@ def zenoh_config(bus: BusSettings) -> zenoh.Config:
 @contextmanager
 def open_session(bus: BusSettings) -> Iterator[zenoh.Session]:
     """Open a Zenoh session for the settings and close it on exit (an unclosed session can hang exit)."""
-    session = zenoh.open(zenoh_config(bus))
+    conf = zenoh_config(bus)
+    session = zenoh.open(conf)
+    if _lossy(conf):
+        _LOSSY_SESSIONS.add(id(session))
     try:
         yield session
     finally:
+        _LOSSY_SESSIONS.discard(id(session))
         session.close()
+
+
+# Sessions (by id, while open) with a link that can lose a declaration: Zenoh over UDP.
+_LOSSY_SESSIONS: set[int] = set()
+
+
+def _lossy(conf: zenoh.Config) -> bool:
+    endpoints: list[Any] = []
+    for path in ("connect/endpoints", "listen/endpoints"):
+        value = json.loads(conf.get_json(path))
+        if isinstance(value, list):
+            endpoints += value
+        elif isinstance(value, dict):  # per-mode endpoints: {"router": [...], "peer": [...], ...}
+            endpoints += [ep for eps in value.values() for ep in eps]
+    return any(str(ep).startswith("udp/") for ep in endpoints)
 
 
 class _RateLimitedLog:
@@ -287,7 +309,7 @@ class _RateLimitedLog:
         self._count: dict[str, int] = {}
         self._lock = threading.Lock()
 
-    def warn(self, kind: str, text: str) -> None:
+    def warn(self, kind: str, text: str, what: str = "dropped message") -> None:
         now = time.monotonic()
         with self._lock:
             self._count[kind] = self._count.get(kind, 0) + 1
@@ -296,7 +318,7 @@ class _RateLimitedLog:
                 return
             self._last[kind] = now
             count = self._count[kind]
-        log.warning("dropped message (%d so far): %s", count, text)
+        log.warning("%s (%d so far): %s", what, count, text)
 
     def event(self, kind: str, text: str, exc: BaseException | None = None) -> None:
         """Like :meth:`warn` for errors: the first of each kind with its traceback, then summaries."""
@@ -497,6 +519,28 @@ def _read_mcap(path: Path) -> Iterator[tuple[Topic, Message]]:
             log.warning("%s ends early (%s): read up to there", path, exc)
 
 
+class SessionPut:
+    """A publisher that declares nothing: every put names its key in full (``Session.put``).
+
+    For a lossy session (a UDP link) only. A declared publisher maps its key to a small number once, and if
+    that ``DeclareKeyExpr`` is lost the router discards every later sample as "Route data with unknown
+    scope" for the rest of the session (measured: the 5 % UDP row of ``goalreach experiment impair`` lost
+    every supervisor state; reproduced in ``tests/shared/test_resubscribe.py``). A put by full key needs no
+    earlier message to have arrived, for a few more bytes per sample.
+    """
+
+    def __init__(self, session: zenoh.Session, key_expr: str, **options: Any) -> None:
+        self._session = session
+        self.key_expr = zenoh.KeyExpr(key_expr)
+        self._options = options
+
+    def put(self, payload: bytes, *, attachment: bytes | None = None) -> None:
+        self._session.put(self.key_expr, payload, attachment=attachment, **self._options)
+
+    def undeclare(self) -> None:
+        """Nothing was declared."""
+
+
 class TypedPublisher(Generic[M]):
     """Publishes one topic's messages with their :class:`Origin`; stamps ``seq`` with the origin's sequence
     number when the caller leaves it 0 (some topics carry their own: a wheel state its tick, a pose its
@@ -504,7 +548,7 @@ class TypedPublisher(Generic[M]):
 
     def __init__(
         self,
-        publisher: zenoh.Publisher,
+        publisher: zenoh.Publisher | SessionPut,
         topic: Topic,
         recorder: Recorder | None = None,
         origin: Origin | None = None,
@@ -635,6 +679,145 @@ class CallbackGate:
             self.closed = True
 
 
+# A stream subscription that has heard nothing for this long is declared again (Resubscriber), then after
+# twice as long, up to the cap; any sample resets it. Streams run at 20 or 100 Hz, so 2 s is 40 periods.
+REDECLARE_AFTER_S = 2.0
+REDECLARE_MAX_S = 30.0
+REDECLARE_CHECK_S = 0.25
+
+
+def redeclare_key(key_expr: str, attempt: int) -> str:
+    """A key expression that matches every key ``key_expr`` matches, spelled differently for each attempt.
+
+    The same spelling would not do: Zenoh maps a declared key expression to a small number once per session
+    and sends later declarations on it by that number, so where the mapping itself was lost, the router
+    rejects every later declaration of the same key ("Unknown wire expr"; seen with a subscriber declared
+    during total loss). A ``$*`` (any characters, none included) in the last chunk, at a position that
+    moves with the attempt, gives a new mapping each time and still matches the key itself; what else it
+    matches, the subscription's :class:`Intake` drops (its key check is exact).
+    """
+    head, _, last = key_expr.rpartition("/")
+    at = len(last) - (attempt - 1) % (len(last) + 1)
+    if attempt <= 0 or last in ("*", "**") or "$*" in last:
+        return key_expr
+    return f"{head}/{last[:at]}$*{last[at:]}"
+
+
+class Watched:
+    """One stream subscription the :class:`Resubscriber` follows."""
+
+    def __init__(self, topic: Topic, key_expr: str, callback: Callable[[zenoh.Sample], None]) -> None:
+        self.topic = topic
+        self.key_expr = key_expr
+        self.callback = callback
+        self.sub: Any = None
+        self.heard = time.monotonic()
+        self.after_s = REDECLARE_AFTER_S
+        self.closed = False
+        self.attempts = 0
+
+
+class Resubscriber:
+    """Declares a silent stream subscription again (issue 14: dead routes over lossy links).
+
+    Zenoh 1.10 sends a declaration once and, over UDP, never again: a subscriber declared while its
+    datagram was lost is unknown to the router for the rest of the session, and the stream stays silent
+    (measured: ``goalreach experiment impair``, UDP 5 %; reproduced in ``tests/shared/test_resubscribe.py``,
+    a subscriber declared during total loss heard nothing in 8 s). A stream subscription that has heard
+    nothing for ``REDECLARE_AFTER_S`` is undeclared and declared anew (not doubled: a doubled one would
+    deliver every sample twice; a silent stream loses nothing in the gap), then after twice as long, up to
+    ``REDECLARE_MAX_S``; any sample resets the back-off. Over a lossy session (``respell``: a UDP link)
+    each attempt spells the key differently (:func:`redeclare_key`), because a lost key mapping makes the
+    router refuse every later declaration of the same spelling. Over TCP and TLS a declaration is never
+    lost, so there this fires only where a stream stopped for its own reasons (a dead producer), costs one
+    declaration per back-off step, and keeps the exact key, which is what the access control of ``goalreach
+    deploy init`` allows. Event topics are silent by nature, so they are not followed: over a lossy link
+    their declarations stay Zenoh's to deliver (README "Zenoh over UDP").
+    """
+
+    def __init__(
+        self, session: zenoh.Session, stats: BusStats, drops: _RateLimitedLog, respell: bool = False
+    ) -> None:
+        self._session = session
+        self._respell = respell
+        self._stats = stats
+        self._drops = drops
+        self._lock = threading.Lock()
+        self._watched: list[Watched] = []
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def declare(self, topic: Topic, key_expr: str, callback: Callable[[zenoh.Sample], None]) -> Watched:
+        """Declare ``callback`` on ``key_expr`` and follow it; the callback must call :meth:`heard`."""
+        entry = Watched(topic, key_expr, callback)
+        entry.sub = self._session.declare_subscriber(key_expr, callback)
+        with self._lock:
+            self._watched.append(entry)
+            if self._thread is None:
+                self._thread = threading.Thread(target=self._run, name="resubscriber", daemon=True)
+                self._thread.start()
+        return entry
+
+    @staticmethod
+    def heard(entry: Watched) -> None:
+        """A sample arrived on ``entry`` (one float store: called for every sample)."""
+        entry.heard = time.monotonic()
+        entry.after_s = REDECLARE_AFTER_S
+
+    def _run(self) -> None:
+        while not self._stop.wait(REDECLARE_CHECK_S):
+            now = time.monotonic()
+            with self._lock:
+                due = [e for e in self._watched if not e.closed and now - e.heard >= e.after_s]
+                for entry in due:
+                    self._redeclare(entry, now)
+
+    def _redeclare(self, entry: Watched, now: float) -> None:
+        if self._session.is_closed():
+            self._stop.set()  # the session closed under an open bus: nothing left to follow
+            return
+        silent_s = now - entry.heard
+        try:
+            entry.sub.undeclare()
+        except zenoh.ZError:
+            pass  # a closing session took it already
+        try:
+            entry.attempts += 1
+            spelled = redeclare_key(entry.key_expr, entry.attempts) if self._respell else entry.key_expr
+            entry.sub = self._session.declare_subscriber(spelled, entry.callback)
+        except zenoh.ZError as exc:
+            self._drops.event("redeclare", f"{entry.key_expr}: could not declare again: {exc}", exc)
+            entry.closed = True
+            return
+        entry.heard = now
+        entry.after_s = min(2.0 * entry.after_s, REDECLARE_MAX_S)
+        BusStats._bump(self._stats.redeclared, entry.topic.value)
+        self._drops.warn(
+            f"{entry.topic.value}:redeclare",
+            f"{entry.key_expr}: nothing heard for {silent_s:.1f} s; subscription declared again",
+            what="silent stream",
+        )
+
+    def followed(self) -> list[tuple[str, str, int]]:
+        """``(topic, key expression declared now, times declared again)`` of every followed subscription."""
+        with self._lock:
+            return [(e.topic.value, str(e.sub.key_expr), e.attempts) for e in self._watched if not e.closed]
+
+    def close(self) -> None:
+        """Stop following and undeclare every followed subscription."""
+        self._stop.set()
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(timeout=2.0)
+        with self._lock:
+            for entry in self._watched:
+                entry.closed = True
+                try:
+                    entry.sub.undeclare()
+                except zenoh.ZError:
+                    pass
+            self._watched.clear()
+
+
 class Intake:
     """The checks every received sample of one subscription passes before it is decoded, cheapest first:
     size, key, origin, replay (module docstring). Shared by :meth:`Bus.subscribe` and
@@ -729,6 +912,10 @@ class Bus:
         self._entities: list[Any] = []
         self._drops = _RateLimitedLog()
         self.stats = BusStats()
+        # A session with a link that can lose a declaration (UDP): publishers declare nothing and silent
+        # subscriptions are respelled (SessionPut, Resubscriber).
+        self.lossy = id(session) in _LOSSY_SESSIONS
+        self.resubscriber = Resubscriber(session, self.stats, self._drops, self.lossy)
 
     # -- publishing --------------------------------------------------------------------------------
 
@@ -742,26 +929,38 @@ class Bus:
         """
         congestion = zenoh.CongestionControl.BLOCK if topic in EVENT_TOPICS else zenoh.CongestionControl.DROP
         key_expr = key(robot_id or self.robot_id, topic)
-        pub = self.session.declare_publisher(key_expr, congestion_control=congestion, express=True)
+        pub = self.declare_publisher(key_expr, congestion_control=congestion, express=True)
         typed: TypedPublisher[Any] = TypedPublisher(pub, topic, self.recorder, Origin(key_expr))
         self._entities.append(pub)
         return typed
+
+    def declare_publisher(self, key_expr: str, **options: Any) -> zenoh.Publisher | SessionPut:
+        """A Zenoh publisher on ``key_expr``, or over a lossy session one that declares nothing
+        (:class:`SessionPut`)."""
+        if self.lossy:
+            return SessionPut(self.session, key_expr, **options)
+        return self.session.declare_publisher(key_expr, **options)
 
     # -- subscribing -------------------------------------------------------------------------------
 
     def subscribe(
         self, topic: Topic, on_message: Callable[[Received], None], *, robot_id: str | None = None
-    ) -> zenoh.Subscriber[None]:
+    ) -> None:
         """Subscribe to ``topic`` of one robot (``robot_id="*"`` for every robot, each message attributed to
-        the robot its key names); only samples that pass :class:`Intake` and decode reach ``on_message``."""
+        the robot its key names); only samples that pass :class:`Intake` and decode reach ``on_message``.
+        A stream topic's subscription is declared again when it falls silent (:class:`Resubscriber`)."""
         model = TOPIC_MODELS[topic]
         intake = Intake(self.stats, self._drops, topic, robot_id or self.robot_id, max_payload_bytes(topic))
         timing = self.recorder if self.recorder is not None and self.recorder.timing else None
         stats = self.stats
         name = topic.value
 
+        watched: Watched | None = None
+
         def callback(sample: zenoh.Sample) -> None:
             entered = time.perf_counter() if timing is not None else 0.0
+            if watched is not None:
+                Resubscriber.heard(watched)
             sender = intake.admit(sample)
             if sender is None:
                 return
@@ -778,9 +977,10 @@ class Bus:
             on_message(Received(topic, sender, msg))
             stats.add_callback_time(name, time.perf_counter() - handed)
 
-        sub = self.session.declare_subscriber(intake.key_expr, callback)
-        self._entities.append(sub)
-        return sub
+        if topic in EVENT_TOPICS:
+            self._entities.append(self.session.declare_subscriber(intake.key_expr, callback))
+        else:
+            watched = self.resubscriber.declare(topic, intake.key_expr, callback)
 
     def subscribe_into(self, inbox: Inbox, *topics: Topic, robot_id: str | None = None) -> None:
         """Feed every message of ``topics`` into ``inbox`` as :class:`Received` items."""
@@ -793,6 +993,7 @@ class Bus:
         """Echo ``diag/ping/<service>`` on ``diag/pong/<service>``: raw round trips to this process."""
         base = f"goalreach/{self.robot_id}/diag"
         pong = self.session.declare_publisher(f"{base}/pong/{self.service}", express=True)
+
         # Echoing is a single non-blocking put, so it is done on Zenoh's thread to measure the bus alone.
         # Only small probes are echoed: an echo of anything is an amplifier for whoever floods it.
         def echo(sample: zenoh.Sample) -> None:
@@ -842,6 +1043,7 @@ class Bus:
 
     def close(self) -> None:
         """Undeclare everything this bus declared (the session stays open)."""
+        self.resubscriber.close()
         for entity in reversed(self._entities):
             try:
                 entity.undeclare()

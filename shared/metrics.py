@@ -8,6 +8,7 @@ Every service run by :func:`shared.runtime.serve` (and the mission service, on i
 | goalreach_bus_messages_dropped_total | counter | topic, reason | dropped unseen (reasons below) |
 | goalreach_bus_messages_rejected_total | counter | topic, reason | decoded, then refused by the service |
 | goalreach_bus_publishers_forgotten_total | counter | topic | publishers evicted from replay windows |
+| goalreach_bus_subscriptions_redeclared_total | counter | topic | silent streams subscribed again |
 | goalreach_bus_callback_seconds_total | counter | topic | wall time in handlers, lock wait included |
 | goalreach_bus_callback_max_seconds | gauge | topic | the longest single handler call |
 | goalreach_service_info | gauge | clock | 1 while the service runs |
@@ -98,6 +99,13 @@ class BusCollector(Collector):
         )
         for topic, n in sorted(stats.forgotten().items()):
             forgotten.add_metric([*self._labels, topic], n)
+        redeclared = CounterMetricFamily(
+            "goalreach_bus_subscriptions_redeclared",
+            "stream subscriptions declared again after a silence (shared.bus.Resubscriber)",
+            labels=names,
+        )
+        for topic, n in sorted(dict(stats.redeclared).items()):
+            redeclared.add_metric([*self._labels, topic], n)
         spent = CounterMetricFamily(
             "goalreach_bus_callback_seconds", "wall seconds in the service's handlers", labels=names
         )
@@ -108,7 +116,7 @@ class BusCollector(Collector):
         )
         for topic, s in sorted(dict(stats.callback_max_s).items()):
             longest.add_metric([*self._labels, topic], s)
-        yield from (received, dropped, rejected, forgotten, spent, longest)
+        yield from (received, dropped, rejected, forgotten, redeclared, spent, longest)
 
 
 class InfoCollector(Collector):

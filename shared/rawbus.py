@@ -20,7 +20,7 @@ from typing import Generic, TypeVar
 
 import zenoh
 
-from shared.bus import Bus, BusStats, Intake, Origin
+from shared.bus import Bus, BusStats, Intake, Origin, Resubscriber, Watched
 from shared.keys import Topic, key
 
 T = TypeVar("T")
@@ -40,7 +40,7 @@ class RawPublisher:
         self.topic = topic
         key_expr = key(robot_id or bus.robot_id, topic)
         self.origin = Origin(key_expr)
-        self._publisher = bus.session.declare_publisher(
+        self._publisher = bus.declare_publisher(
             key_expr,
             congestion_control=zenoh.CongestionControl.DROP,
             express=True,
@@ -80,9 +80,12 @@ class _RawCallback(Generic[T]):
         self.topic, self.stamp_of = intake.topic, stamp_of
         rec = bus.recorder
         self.timing = rec if rec is not None and rec.timing else None
+        self.watched: Watched | None = None
 
     def __call__(self, sample: zenoh.Sample) -> None:
         entered = time.perf_counter() if self.timing is not None else 0.0
+        if self.watched is not None:
+            Resubscriber.heard(self.watched)
         sender = self.intake.admit(sample)
         if sender is None:
             return
@@ -108,16 +111,15 @@ def subscribe_raw(
     max_bytes: int,
     robot_id: str | None = None,
     stamp_of: Callable[[T], float] | None = None,
-) -> zenoh.Subscriber[None]:
+) -> None:
     """Subscribe to raw payloads of ``topic``; ``on_message(robot_id, decode(payload))`` for each good one.
 
     A payload over ``max_bytes``, on another key, without its origin or replayed is dropped before it is
     copied (:class:`~shared.bus.Intake`); one whose ``decode`` raises ValueError is dropped.
     ``robot_id="*"`` subscribes to every robot, each payload attributed to the robot its key names.
-    ``stamp_of`` labels receipts in the timing record.
+    ``stamp_of`` labels receipts in the timing record. The subscription is declared again when it falls
+    silent (:class:`~shared.bus.Resubscriber`; raw topics are streams).
     """
     intake = Intake(bus.stats, bus._drops, topic, robot_id or bus.robot_id, max_bytes)
     callback = _RawCallback(bus, intake, on_message, decode, stamp_of)
-    sub = bus.session.declare_subscriber(intake.key_expr, callback)
-    bus._entities.append(sub)
-    return sub
+    callback.watched = bus.resubscriber.declare(topic, intake.key_expr, callback)
