@@ -60,6 +60,7 @@ from services.launcher import ROBOT_SERVICES, LaunchError, ProcessGroup, start_s
 from shared.bus import AliveSet, Bus, open_session
 from shared.keys import Topic
 from shared.net import free_port
+from shared.priority import ENV_CONTROL_NICE
 from shared.settings import Settings
 
 log = logging.getLogger(__name__)
@@ -88,6 +89,9 @@ class FleetSpec:
     seed: int = 0
     out_dir: Path = Path("runs/fleet")
     warmup_s: float = 5.0
+    # Nice level of the control processes (shared.priority.CONTROL_PROCESSES), None = unchanged: with -10
+    # the control loop runs ahead of the mission service and the observer when the cores are contended.
+    control_nice: int | None = None
 
 
 @dataclass
@@ -265,6 +269,8 @@ def run_size(spec: FleetSpec, n: int) -> dict[str, Any]:
         "GOALREACH_HTTP_PORT": str(http_port),
         "GOALREACH_DB_PATH": str(out / "mission.sqlite3"),
     }
+    if spec.control_nice is not None:
+        extra[ENV_CONTROL_NICE] = str(spec.control_nice)
     group = ProcessGroup()
     observer = Observer()
     # What the rest of the machine uses with none of this stack running (it may be shared).
@@ -488,6 +494,7 @@ def run_fleet(spec: FleetSpec) -> dict[str, Any]:
         "seconds": spec.seconds,
         "terrain": spec.terrain,
         "localization": "standin",
+        "control_nice": spec.control_nice,
         "largest_ok": max(ok) if ok else 0,
         "runs": runs,
     }
@@ -542,7 +549,13 @@ def table(result: dict[str, Any]) -> str:
     text += (
         f"\n\nLargest N with no missed deadline: {result['largest_ok']} "
         f"({result['cpu_count']} cores, speed {result['speed']}, {result['seconds']:.0f} s per size, "
-        "stand-in localization)"
+        "stand-in localization"
+        + (
+            f", control processes at nice {result['control_nice']}"
+            if result.get("control_nice") is not None
+            else ""
+        )
+        + ")"
     )
     return text
 
