@@ -94,6 +94,7 @@ def test_raw_subscriber_drops_oversized_and_malformed_payloads(router, make_bus)
     # subscriber has counted one (bounded), then good frames until one lands.
     oversized = frames.encode(meta.model_copy(update={"width_px": 80, "height_px": 40}), big, big)
     deadline = time.monotonic() + 10.0
+
     def counted() -> bool:
         return bool(bus.stats.oversize.get("stereo") and bus.stats.malformed.get("stereo"))
 

@@ -224,9 +224,7 @@ def test_faults_are_listed_with_their_events_and_robot_time_triggers(api_stack) 
     assert f["bus_trigger"]["type"] == "at_time"
     assert f["bus_trigger"]["at_s"] == pytest.approx(f["created_s"] + 500, abs=1e-6)
     assert f["trigger"] == {"type": "after", "after_s": 500.0}
-    camera = svc.post(
-        "/api/v1/faults", {"kind": "camera_occlusion", "magnitude": 0.4, "duration_s": 1.0}
-    )
+    camera = svc.post("/api/v1/faults", {"kind": "camera_occlusion", "magnitude": 0.4, "duration_s": 1.0})
     assert camera.status_code == 201, camera.text  # camera faults are in the vocabulary, with a magnitude
     clear = svc.post("/api/v1/faults", {"kind": "clear"})
     assert clear.status_code == 201

@@ -38,7 +38,8 @@ pytestmark = [
     pytest.mark.skipif(not REAL_STACK, reason=NO_REAL_STACK),
 ]
 STACK = ("robot", "localization", "planner", "actuator", "supervisor")
-GOALS = [{"x": 2.0, "y": 0.0}, {"x": 2.0, "y": 2.0}, {"x": 0.0, "y": 2.0}]
+# Two goals reached, the fault on arrival at the second, the third aborted: 1 m sides are enough for that.
+GOALS = [{"x": 1.0, "y": 0.0}, {"x": 1.0, "y": 1.0}, {"x": 0.0, "y": 1.0}]
 CLOCKS = {
     "lockstep": {"mode": "lockstep", "lockstep_timeout_s": 2.0},
     "realtime": {"mode": "realtime", "speed": 4.0},

@@ -263,8 +263,9 @@ def test_a_fault_on_r2_brakes_r2_and_never_touches_r1(fleet_up) -> None:
         assert r.status_code == 201, r.text
         return r.json()
 
-    # Both drive ahead (+x, the start heading); r1 goes further, so it is still driving when r2 is hit.
-    m1 = post("/api/v1/robots/r1/missions", {"goals": [{"x": 8.0, "y": 0.0}]})
+    # Both drive ahead (+x, the start heading); r1 goes further, so it is still driving when r2 is hit (at
+    # 3 robot s, well under a metre along at the planner's top speed of 0.25 m/s).
+    m1 = post("/api/v1/robots/r1/missions", {"goals": [{"x": 5.0, "y": 0.0}]})
     pose_jump = {
         "kind": "pose_jump",
         "magnitude": 0.5,
@@ -421,3 +422,15 @@ def test_fleet_experiment_counts_late_and_skipped_evaluations_from_the_timing_re
     assert got["robot_time_rate"] == pytest.approx(1.0, abs=0.05)
     # Outside the wall window nothing counts.
     assert loop_timing(tmp_path, 200.0, 300.0)["commands"] == 0
+
+
+def test_fleet_experiment_takes_a_control_nice_level_and_names_it_in_the_table() -> None:
+    from services.cli import build_parser
+    from services.experiments.fleet import table
+
+    args = build_parser().parse_args(["experiment", "fleet", "--robots", "2", "--control-nice", "-10"])
+    assert args.control_nice == -10
+    assert build_parser().parse_args(["experiment", "fleet"]).control_nice is None
+    result = {"runs": [], "largest_ok": 0, "cpu_count": 2, "speed": 1.0, "seconds": 60.0}
+    assert "nice" not in table({**result, "control_nice": None})
+    assert "control processes at nice -10" in table({**result, "control_nice": -10})

@@ -44,15 +44,31 @@ VALID: dict[Topic, dict[str, Any]] = {
     Topic.ACTIVE_GOAL: {"stamp_s": 0.0, "active": True, "mission_id": "m", "goal_index": 0, "x_m": 3.0},
     Topic.SUPERVISOR: {"stamp_s": 0.0, "mode": "RUN", "reason": "rho_ok", "rho": 0.1, "E_m": 0.1, "O_m": 1.0},
     Topic.TRANSITION: {"stamp_s": 0.0, "from_mode": "RUN", "to_mode": "BRAKE", "reason": "pose_jump"},
-    Topic.GOAL_EVENT: {"stamp_s": 0.0, "goal_index": 0, "goal": {"x": 1, "y": 1}, "final": {"x": 1, "y": 1},
-                       "error_m": 0.0},
+    Topic.GOAL_EVENT: {
+        "stamp_s": 0.0,
+        "goal_index": 0,
+        "goal": {"x": 1, "y": 1},
+        "final": {"x": 1, "y": 1},
+        "error_m": 0.0,
+    },
     Topic.FAULT: {"stamp_s": 0.0, "fault_id": "f", "kind": "pose_jump"},
     Topic.FAULT_EVENT: {
-        "stamp_s": 0, "fault_id": "f", "kind": "pose_jump", "action": "armed", "service": "s"
+        "stamp_s": 0,
+        "fault_id": "f",
+        "kind": "pose_jump",
+        "action": "armed",
+        "service": "s",
     },
-    Topic.TELEMETRY: {"stamp_s": 0.0, "v_ref_mps": 0, "omega_ref_radps": 0, "v_meas_mps": 0,
-                      "omega_meas_radps": 0, "wheel_speed_mps": [0, 0, 0, 0], "u": [0, 0, 0, 0],
-                      "chi_hat": [0, 0, 0, 0]},
+    Topic.TELEMETRY: {
+        "stamp_s": 0.0,
+        "v_ref_mps": 0,
+        "omega_ref_radps": 0,
+        "v_meas_mps": 0,
+        "omega_meas_radps": 0,
+        "wheel_speed_mps": [0, 0, 0, 0],
+        "u": [0, 0, 0, 0],
+        "chi_hat": [0, 0, 0, 0],
+    },
 }
 
 NUMBERS = st.one_of(
