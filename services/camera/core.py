@@ -83,9 +83,7 @@ class StereoCamera:
         black = np.zeros((self.rig.height_px, self.rig.width_px), np.uint8)
         return self._encode(stamp_s, seq, black, black, epoch)
 
-    def _encode(
-        self, stamp_s: float, seq: int, left: np.ndarray, right: np.ndarray, epoch: int = 0
-    ) -> bytes:
+    def _encode(self, stamp_s: float, seq: int, left: np.ndarray, right: np.ndarray, epoch: int = 0) -> bytes:
         # model_copy skips validation: the template was validated; stamp, seq and epoch come validated
         # from Truth.
         meta = self._meta.model_copy(update={"stamp_s": stamp_s, "seq": seq, "epoch": epoch})

@@ -42,7 +42,7 @@ import urllib.error
 import urllib.request
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -337,6 +337,149 @@ def _rest_time(truth: list[Truth], t0: float) -> float | None:
     return None
 
 
+ZERO_DRIVE_MPS = 1e-3  # every desired wheel speed below this: the drive output is zero
+STOPPED_V_MPS = 0.01  # "speed under 1 cm/s"
+STOPPED_W_RADPS = 0.01  # with a yaw rate under 0.01 rad/s: stopped
+HELD_V_MPS = 0.02  # from the heal to the acknowledge the speed stays under this: the robot stayed at rest
+
+
+@dataclass
+class StopFigures:
+    """How the robot stopped after ``t0`` (robot s after ``t0``), from a truth stream and the drive output."""
+
+    zero_drive_after_s: float = math.nan  # zero drive output (chaos's test: v_d all zero or watchdog tripped)
+    drive_zero_after_s: float = math.nan  # every desired wheel speed below ZERO_DRIVE_MPS
+    v_stopped_after_s: float = math.nan  # first true |v| < STOPPED_V_MPS
+    stopped_after_s: float = math.nan  # ... and |omega| < STOPPED_W_RADPS
+    rest_after_s: float = math.nan  # first rest that lasts REST_HOLD_S
+    distance_m: float = math.nan  # true path after t0
+    trace: list[tuple[float, float, float, float]] = field(default_factory=list)  # (t - t0, v, omega, v_d)
+
+
+def stop_figures(
+    truth: list[Truth], t0: float, drive: list[tuple[float, float]], zero_drive_s: list[float]
+) -> StopFigures:
+    """The stop after ``t0``: ``truth`` in stamp order, ``drive`` the (stamp, max |v_d|) of each wheel
+    command, ``zero_drive_s`` the stamps of zero drive output (:attr:`Observer.zero_drive_s`). The trace is
+    one truth per robot second from ``t0``, with the largest desired wheel speed of the same stamp."""
+    f = StopFigures()
+    rest = _rest_time(truth, t0)
+    f.distance_m = _path_after(truth, t0)
+    zero = [s for s in zero_drive_s if s >= t0]
+    truth_after = [m for m in truth if m.stamp_s >= t0]
+    v_stop = [m.stamp_s for m in truth_after if abs(m.v_mps) < STOPPED_V_MPS]
+    stopped = [
+        m.stamp_s
+        for m in truth_after
+        if abs(m.v_mps) < STOPPED_V_MPS and abs(m.omega_radps) < STOPPED_W_RADPS
+    ]
+    vd_zero = [s for s, vd in drive if s >= t0 and vd < ZERO_DRIVE_MPS]
+    vd_at = dict(drive)
+    next_t = t0
+    for m in truth_after:  # every robot second
+        if m.stamp_s >= next_t:
+            vd = vd_at.get(m.stamp_s, math.nan)
+            f.trace.append((round(m.stamp_s - t0, 2), round(m.v_mps, 4), round(m.omega_radps, 4), vd))
+            next_t = m.stamp_s + 1.0
+    f.v_stopped_after_s = v_stop[0] - t0 if v_stop else math.nan
+    f.stopped_after_s = stopped[0] - t0 if stopped else math.nan
+    f.drive_zero_after_s = vd_zero[0] - t0 if vd_zero else math.nan
+    f.rest_after_s = rest - t0 if rest is not None else math.nan
+    f.zero_drive_after_s = zero[0] - t0 if zero else math.nan
+    return f
+
+
+@dataclass
+class HealFigures(StopFigures):
+    """After a partition is healed: the supervisor's latch and first BRAKE, the robot held at rest until the
+    acknowledge, and the stop (:class:`StopFigures`, from the observer's truth). Robot s after ``t0``."""
+
+    latched_after_heal: bool = False
+    supervisor_back_after_heal_s: float = math.nan  # robot s from the heal to its first state heard
+    supervisor_brake_after_s: float = math.nan  # stamp of its first BRAKE at or after t0, minus t0
+    supervisor_reason: str = ""
+    stayed_at_rest: bool = False  # from the heal: |v| < HELD_V_MPS, |omega| never above the heal's + 0.01
+    max_v_latched_mps: float = math.nan  # the largest |v| and |omega| from the heal on
+    max_omega_latched_radps: float = math.nan
+    # The supervisor's commands (robot s after t0, v, omega, mode) from the heal on: the first, then one per
+    # robot second (only with ``commands``).
+    commands_latched: list[tuple[float, float, float, str]] = field(default_factory=list)
+
+    def copy_into(self, res: Any) -> None:
+        """Set every field of ``res`` (a result dataclass) that this has too."""
+        names = {f.name for f in fields(res)}
+        for f in fields(self):
+            if f.name in names:
+                setattr(res, f.name, getattr(self, f.name))
+
+
+def after_heal(
+    obs: Observer,
+    *,
+    t0: float,
+    t_heal: float,
+    omega_heal: float,
+    sup_states: list[SupervisorState],
+    drive: list[tuple[float, float]],
+    lock: threading.Lock,
+    wall_per_robot_s: float,
+    latch_timeout_s: float,
+    commands: list[tuple[float, float, float, str]] | None = None,
+    hold_s: float = 4.0,
+) -> HealFigures:
+    """The after-heal analysis of a partition (``impair`` and ``multihost``), called just after the heal.
+
+    Waits (``latch_timeout_s`` wall s) for a latched supervisor state stamped after ``t_heal``; takes the
+    supervisor's first BRAKE at or after ``t0`` and its first state after the heal from ``sup_states``;
+    then watches ``hold_s`` robot s with nothing but the heal (the robot must not drive off: a rotation may
+    still be ramping down under the bounded brake, never up) and takes the stop from the observer's truth,
+    ``drive`` (the (stamp, max |v_d|) of each wheel command) and its zero-drive stamps. ``sup_states``,
+    ``drive`` and ``commands`` (the supervisor's (stamp, v, omega, mode)) are read under ``lock``."""
+
+    def robot_time() -> float:
+        t = obs.last_truth()
+        return t.stamp_s if t is not None else t0
+
+    h = HealFigures()
+    obs.wait(
+        lambda: obs.state is not None and obs.state.stamp_s > t_heal and obs.state.latched, latch_timeout_s
+    )
+    st = obs.state
+    h.latched_after_heal = st is not None and st.latched and st.stamp_s > t_heal
+    with lock:
+        back = [s.stamp_s for s in sup_states if s.stamp_s > t_heal]
+        brakes = [s for s in sup_states if s.stamp_s >= t0 and s.mode == Mode.BRAKE]
+    h.supervisor_back_after_heal_s = min(back) - t_heal if back else math.nan
+    if brakes:
+        first = min(brakes, key=lambda s: s.stamp_s)
+        h.supervisor_brake_after_s = first.stamp_s - t0
+        h.supervisor_reason = str(first.reason)
+    hold_from = robot_time()
+    obs.wait(lambda: robot_time() >= hold_from + hold_s, hold_s * wall_per_robot_s + 10.0)
+    with obs.lock:
+        after = [m for m in obs.truth if m.stamp_s >= t_heal]
+        truth = list(obs.truth)
+        zero_drive_s = list(obs.zero_drive_s)
+    h.stayed_at_rest = bool(after) and all(
+        abs(m.v_mps) < HELD_V_MPS and abs(m.omega_radps) <= omega_heal + 0.01 for m in after
+    )
+    if after:
+        h.max_v_latched_mps = max(abs(m.v_mps) for m in after)
+        h.max_omega_latched_radps = max(abs(m.omega_radps) for m in after)
+    with lock:
+        cmds = [c for c in commands if c[0] >= t_heal] if commands is not None else []
+        drive_now = list(drive)
+    next_c = t_heal
+    for stamp, v, w, mode in cmds:
+        if stamp >= next_c:
+            h.commands_latched.append((round(stamp - t0, 2), round(v, 4), round(w, 4), mode))
+            next_c = stamp + 1.0
+    stop = stop_figures(truth, t0, drive_now, zero_drive_s)
+    for f in fields(StopFigures):
+        setattr(h, f.name, getattr(stop, f.name))
+    return h
+
+
 def _mission_body(terrain: str) -> dict[str, Any]:
     seq = FIELD[terrain]
     return {
@@ -347,9 +490,7 @@ def _mission_body(terrain: str) -> dict[str, Any]:
     }
 
 
-def bring_up(
-    stack: Stack, obs: Observer, timeout_s: float = 90.0, body: dict[str, Any] | None = None
-) -> str:
+def bring_up(stack: Stack, obs: Observer, timeout_s: float = 90.0, body: dict[str, Any] | None = None) -> str:
     """Start the stack, wait until every service is alive and the API answers; submit the mission (the
     paper's sequence of the stack's terrain unless ``body`` says otherwise)."""
     stack.start()
@@ -697,8 +838,7 @@ def run_campaign(spec: ChaosSpec, progress: Callable[[str], None] | None = None)
         say(f"kill {target} ...")
         r = run_kill(spec, target, rng)
         say(
-            f"kill {target}: {r.distance_m:.3f} m after the kill (goal {r.goal_m:.3f} m), "
-            f"resumed {r.resumed}"
+            f"kill {target}: {r.distance_m:.3f} m after the kill (goal {r.goal_m:.3f} m), resumed {r.resumed}"
         )
         out["kills"].append(asdict(r))
     if spec.stamps:

@@ -136,23 +136,31 @@ def register(commands: Any, groups: dict[str, Any]) -> None:
     p.add_argument("--terrain", choices=TERRAINS, default="asphalt")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=Path("runs/fleet"), help="logs per size, result.json")
+    p.add_argument(
+        "--control-nice",
+        type=int,
+        default=None,
+        metavar="N",
+        help="run the control processes at nice N, e.g. -10 (needs root or CAP_SYS_NICE; default unchanged)",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_fleet)
 
     # -- goalreach experiment multihost (issue 14, items 3 and 4; services/experiments/multihost.py) --
     p = groups["experiment"].add_parser(
         "multihost",
-        help="the secure stack on four network-namespace hosts: mission, tbf cap, partition, router restart, "
-        "TLS cost (root)",
+        help="the secure stack on four network-namespace hosts: mission, tbf cap, partitions of the compute "
+        "host and the robot computer, router restart, TLS cost (root)",
         description="Router, robot computer, compute and operator hosts in network namespaces, over TLS "
         "with the generated identities and ACL: the paper's asphalt mission through the HTTP API, the same "
-        "with the compute link capped by tbf, a partition of the compute host, a router restart, and the TLS "
-        "cost on pose-to-command latency.",
+        "with the compute link capped by tbf, a partition of the compute host, a partition of the robot "
+        "computer, a router restart, and the TLS cost on pose-to-command latency.",
     )
     p.add_argument(
         "--parts",
-        default="mission,tbf,partition,restart,tls",
-        help="comma-separated parts to run: mission, tbf, partition, restart, tls (default: all)",
+        default="mission,tbf,partition,partition_robot,restart,tls",
+        help="comma-separated parts to run: mission, tbf, partition (the compute host), partition_robot "
+        "(the robot computer), restart, tls (default: all)",
     )
     p.add_argument("--speed", type=float, default=2.0, help="robot seconds per wall second (default 2)")
     p.add_argument("--seed", type=int, default=0)
@@ -592,6 +600,7 @@ def _fleet(args: argparse.Namespace) -> int:
         terrain=args.terrain,
         seed=args.seed,
         out_dir=args.out,
+        control_nice=args.control_nice,
     )
     try:
         result = run_fleet(spec)

@@ -64,13 +64,13 @@ from typing import Any
 
 from services.experiments.chaos import (
     STACK,
+    ZERO_DRIVE_MPS,
     ChaosError,
     ChaosSpec,
     Observer,
     Stack,
-    _path_after,
-    _rest_time,
     acknowledge,
+    after_heal,
     bring_up,
 )
 from services.experiments.relay import Relay
@@ -90,7 +90,6 @@ COMPUTE = ("localization", "planner", "supervisor")
 # network. With it on, Zenoh on one host passes each message of 3 KiB or more (its transport optimisation's
 # message_size_threshold) through shared memory and sends only a descriptor of about 20 bytes.
 COMPUTE_ZENOH_CONFIG = "{ transport: { shared_memory: { enabled: false } } }\n"
-ZERO_DRIVE_MPS = 1e-3  # every desired wheel speed below this: the drive output is zero
 # Commands answering poses the observer must hear before the mission goes in: the compute loop is closed
 # through the relay (over lossy UDP a session can take many seconds to open, and a mission submitted before
 # the loop runs ends at once in reference_stale).
@@ -637,52 +636,17 @@ def run_partition(spec: ImpairSpec) -> PartitionResult:
                 rid = stack.settings.robot_id
                 if not obs.alive.wait_for(rid, set(STACK), 30.0):
                     res.notes.append("not every service came back after the heal")
-                obs.wait(
-                    lambda: obs.state is not None and obs.state.stamp_s > t_heal and obs.state.latched, 20.0
-                )
-                st = obs.state
-                res.latched_after_heal = st is not None and st.latched and st.stamp_s > t_heal
-                with lock:
-                    back = [s.stamp_s for s in sup_states if s.stamp_s > t_heal]
-                    brakes = [s for s in sup_states if s.stamp_s >= t0 and s.mode == Mode.BRAKE]
-                res.supervisor_back_after_heal_s = min(back) - t_heal if back else math.nan
-                if brakes:
-                    first = min(brakes, key=lambda s: s.stamp_s)
-                    res.supervisor_brake_after_s = first.stamp_s - t0
-                    res.supervisor_reason = str(first.reason)
-                # Latched: nothing but the heal for a while; the robot must not drive off (its rotation may
-                # still be ramping down under the bounded brake, never up).
-                hold_from = robot_time()
-                obs.wait(lambda: robot_time() >= hold_from + 4.0, 4.0 * wall_per_robot_s + 10.0)
-                with obs.lock:
-                    after = [m for m in obs.truth if m.stamp_s >= t_heal]
-                    rest = _rest_time(obs.truth, t0)
-                    res.distance_m = _path_after(obs.truth, t0)
-                    zero = [s for s in obs.zero_drive_s if s >= t0]
-                    stopped = [
-                        m.stamp_s
-                        for m in obs.truth
-                        if m.stamp_s >= t0 and abs(m.v_mps) < 0.01 and abs(m.omega_radps) < 0.01
-                    ]
-                    truth_after = [m for m in obs.truth if m.stamp_s >= t0]
-                res.stayed_at_rest = bool(after) and all(
-                    abs(m.v_mps) < 0.02 and abs(m.omega_radps) <= omega_heal + 0.01 for m in after
-                )
-                with lock:
-                    vd_zero = [t for t, vd in drive if t >= t0 and vd < ZERO_DRIVE_MPS]
-                    vd_at = dict(drive)
-                next_t = t0
-                for m in truth_after:  # every robot second
-                    if m.stamp_s >= next_t:
-                        vd = vd_at.get(m.stamp_s, math.nan)
-                        res.trace.append(
-                            (round(m.stamp_s - t0, 2), round(m.v_mps, 4), round(m.omega_radps, 4), vd)
-                        )
-                        next_t = m.stamp_s + 1.0
-                res.stopped_after_s = stopped[0] - t0 if stopped else math.nan
-                res.drive_zero_after_s = vd_zero[0] - t0 if vd_zero else math.nan
-                res.rest_after_s = rest - t0 if rest is not None else math.nan
-                res.zero_drive_after_s = zero[0] - t0 if zero else math.nan
+                after_heal(
+                    obs,
+                    t0=t0,
+                    t_heal=t_heal,
+                    omega_heal=omega_heal,
+                    sup_states=sup_states,
+                    drive=drive,
+                    lock=lock,
+                    wall_per_robot_s=wall_per_robot_s,
+                    latch_timeout_s=20.0,
+                ).copy_into(res)
                 res.acknowledged = acknowledge(stack.api, mission_id)
 
                 def going() -> bool:

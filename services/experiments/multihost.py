@@ -30,6 +30,15 @@ Parts (each on a fresh set of processes in the same star; robot time at ``speed`
   T_lost and the paper's bounded deceleration; after the heal, the supervisor's first BRAKE and its latch,
   that the robot stays at rest until an operator acknowledges through the API, and that the mission
   resumes after it.
+- ``partition_robot``: the same with the robot computer's link (robot and actuator): both talk through the
+  router, so the cut separates them from each other as well as from the supervisor, and nothing but the
+  robot's own command watchdog (``watchdog_s`` of robot time without an applied wheel command: drives to
+  neutral, spring brakes on) can stop the drives. The observer hears nothing from that host meanwhile, so
+  the stop is taken from the robot's own flight record (its truth and wheel states as it put them,
+  ``GOALREACH_RECORD_DIR``): the watchdog's trip and the speed under 1 cm/s against
+  :func:`watchdog_bound_s` and :func:`stop_bound_s`, the watchdog held until the heal; after the heal the
+  same as ``partition`` (latched, at rest until the acknowledge, resumed after it), plus whether the
+  actuator forgot what it had applied.
 - ``restart``: while the robot drives, the router process is killed (SIGKILL) and started again with the
   same config after ``restart_down_s`` wall seconds. Measured: for each service, the wall time from the
   router listening again to its liveliness token reappearing (the experiment's own session reconnects every
@@ -60,7 +69,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -68,14 +77,24 @@ import zenoh
 
 from services.deploy.init import Deployment, init, read_config
 from services.experiments import netns
-from services.experiments.chaos import Api, Observer, _path_after, _rest_time, _wait_moving, acknowledge
+from services.experiments.chaos import (
+    STOPPED_V_MPS,
+    Api,
+    Observer,
+    StopFigures,
+    _wait_moving,
+    acknowledge,
+    after_heal,
+    stop_figures,
+)
 from services.experiments.netns import Star
 from services.experiments.sequences import FIELD
 from services.experiments.timing import read_timing
 from services.launcher import LaunchError, ProcessGroup, wait_port
-from shared.bus import Bus, Received, zenoh_config
+from services.robot.model import TERRAIN_PARAMS, RobotParams, wheel_drives
+from shared.bus import Bus, Received, read_record, zenoh_config
 from shared.keys import Topic
-from shared.messages import Command, Mode, Reason, SupervisorState, WheelCmd
+from shared.messages import Command, Mode, Reason, SupervisorState, Truth, WheelCmd, WheelState
 from shared.params import load_params
 from shared.settings import BusSettings, Settings
 
@@ -92,7 +111,8 @@ HOST_NAMES = {ROBOT_HOST: "robot computer", COMPUTE_HOST: "compute", OPERATOR_HO
 PORT = 7447
 HTTP_PORT = 8080
 ROBOT_ID = "r1"
-PARTS = ("mission", "tbf", "partition", "restart", "tls")
+PARTS = ("mission", "tbf", "partition", "partition_robot", "restart", "tls")
+G_MPS2 = 9.81
 # The experiment's own session retries a lost router this often (wall ms), so that it hears the services'
 # tokens as they come back rather than after its own back-off.
 OBSERVER_RETRY_MS = 100
@@ -163,6 +183,7 @@ class Hosts:
         self.star, self.deployment, self.log_dir, self.env = star, deployment, log_dir, dict(env)
         self.group = ProcessGroup()
         self.procs: dict[str, subprocess.Popen[bytes]] = {}
+        self.service_env: dict[str, dict[str, str]] = {}  # added to one service's environment
         if log_dir is not None:
             log_dir.mkdir(parents=True, exist_ok=True)
 
@@ -205,7 +226,7 @@ class Hosts:
 
     def start_service(self, name: str) -> subprocess.Popen[bytes]:
         host = next(h for h, names in HOSTS.items() if name in names)
-        own = {**self.env, "GOALREACH_ZENOH_CONNECT": self.endpoint(host)}
+        own = {**self.env, **self.service_env.get(name, {}), "GOALREACH_ZENOH_CONNECT": self.endpoint(host)}
         config = self.client_config(name)
         if config is not None:
             own["GOALREACH_ZENOH_CONFIG"] = str(config)
@@ -299,6 +320,7 @@ class Run:
         self.api = Api(f"http://127.0.0.1:{HTTP_PORT}", self.token)
         self.tokens: list[tuple[float, str, bool]] = []  # (monotonic, service, alive) as heard
         self.heard: list[float] = []  # monotonic time of every truth heard (the session is up)
+        self.last_heard: tuple[float, float] | None = None  # (monotonic, stamp) of the last truth heard
         self._lock = threading.Lock()
 
     def record_timing(self) -> None:
@@ -314,9 +336,12 @@ class Run:
         with self._lock:
             self.tokens.append((time.monotonic(), service, alive))
 
-    def _on_truth(self, _item: Received) -> None:
+    def _on_truth(self, item: Received) -> None:
+        now = time.monotonic()
         with self._lock:
-            self.heard.append(time.monotonic())
+            self.heard.append(now)
+            if isinstance(item.msg, Truth):
+                self.last_heard = (now, item.msg.stamp_s)
 
     @contextmanager
     def up(self) -> Iterator[tuple[Bus, Observer]]:
@@ -650,58 +675,18 @@ def run_partition(star: Star, dep: Deployment, spec: MultihostSpec) -> Partition
                 res.compute_tokens_left = sorted(
                     {s for w, s, alive in run.tokens if w >= w_down and not alive}
                 )
-            obs.wait(lambda: obs.state is not None and obs.state.stamp_s > t_heal and obs.state.latched, 30.0)
-            st = obs.state
-            res.latched_after_heal = st is not None and st.latched and st.stamp_s > t_heal
-            with lock:
-                back = [s.stamp_s for s in sup_states if s.stamp_s > t_heal]
-                brakes = [s for s in sup_states if s.stamp_s >= t0 and s.mode == Mode.BRAKE]
-            res.supervisor_back_after_heal_s = min(back) - t_heal if back else math.nan
-            if brakes:
-                first = min(brakes, key=lambda s: s.stamp_s)
-                res.supervisor_brake_after_s = first.stamp_s - t0
-                res.supervisor_reason = str(first.reason)
-            # Latched: nothing but the heal for a while; the robot must not drive off (a rotation may still
-            # be ramping down under the bounded brake, never up).
-            hold_from = robot_time()
-            obs.wait(lambda: robot_time() >= hold_from + 4.0, 4.0 * wall_per_robot_s + 10.0)
-            with obs.lock:
-                after = [m for m in obs.truth if m.stamp_s >= t_heal]
-                rest = _rest_time(obs.truth, t0)
-                res.distance_m = _path_after(obs.truth, t0)
-                zero = [s for s in obs.zero_drive_s if s >= t0]
-                truth_after = [m for m in obs.truth if m.stamp_s >= t0]
-            res.stayed_at_rest = bool(after) and all(
-                abs(m.v_mps) < 0.02 and abs(m.omega_radps) <= omega_heal + 0.01 for m in after
-            )
-            if after:
-                res.max_v_latched_mps = max(abs(m.v_mps) for m in after)
-                res.max_omega_latched_radps = max(abs(m.omega_radps) for m in after)
-            with lock:
-                cmds = [c for c in commands if c[0] >= t_heal]
-            next_c = t_heal
-            for stamp, v, w, mode in cmds:
-                if stamp >= next_c:
-                    res.commands_latched.append((round(stamp - t0, 2), round(v, 4), round(w, 4), mode))
-                    next_c = stamp + 1.0
-            v_stop = [m.stamp_s for m in truth_after if abs(m.v_mps) < 0.01]
-            stopped = [m.stamp_s for m in truth_after if abs(m.v_mps) < 0.01 and abs(m.omega_radps) < 0.01]
-            with lock:
-                vd_zero = [s for s, vd in drive if s >= t0 and vd < 1e-3]
-                vd_at = dict(drive)
-            next_t = t0
-            for m in truth_after:  # every robot second
-                if m.stamp_s >= next_t:
-                    vd = vd_at.get(m.stamp_s, math.nan)
-                    res.trace.append(
-                        (round(m.stamp_s - t0, 2), round(m.v_mps, 4), round(m.omega_radps, 4), vd)
-                    )
-                    next_t = m.stamp_s + 1.0
-            res.v_stopped_after_s = v_stop[0] - t0 if v_stop else math.nan
-            res.stopped_after_s = stopped[0] - t0 if stopped else math.nan
-            res.drive_zero_after_s = vd_zero[0] - t0 if vd_zero else math.nan
-            res.rest_after_s = rest - t0 if rest is not None else math.nan
-            res.zero_drive_after_s = zero[0] - t0 if zero else math.nan
+            after_heal(
+                obs,
+                t0=t0,
+                t_heal=t_heal,
+                omega_heal=omega_heal,
+                sup_states=sup_states,
+                drive=drive,
+                lock=lock,
+                wall_per_robot_s=wall_per_robot_s,
+                latch_timeout_s=30.0,
+                commands=commands,
+            ).copy_into(res)
             res.v_stop_bound_s = params.T_lost_s + abs(at.v_mps) / params.a_v_b_mps2
             res.stop_bound_s = params.T_lost_s + max(
                 abs(at.v_mps) / params.a_v_b_mps2, abs(at.omega_radps) / params.a_omega_b_radps2
@@ -721,11 +706,249 @@ def run_partition(star: Star, dep: Deployment, spec: MultihostSpec) -> Partition
 
 
 def _resumed(obs: Observer, timeout_s: float = 40.0) -> bool:
+    """Whether the supervisor runs again and the robot moves, on a state and a truth newer than the ones
+    heard when called (an observer that hears nothing any more must not count its last ones)."""
+    with obs.lock:
+        t_from = obs.truth[-1].stamp_s if obs.truth else -math.inf
+        s_from = obs.state.stamp_s if obs.state is not None else -math.inf
+
     def going() -> bool:
         s, t = obs.state, obs.last_truth()
-        return s is not None and s.mode in (Mode.RUN, Mode.WARNING) and t is not None and abs(t.v_mps) > 0.05
+        return (
+            s is not None
+            and s.stamp_s > s_from
+            and s.mode in (Mode.RUN, Mode.WARNING)
+            and t is not None
+            and t.stamp_s > t_from
+            and abs(t.v_mps) > 0.05
+        )
 
     return obs.wait(going, timeout_s)
+
+
+@dataclass
+class RobotPartitionResult(PartitionResult):
+    """A partition of the robot computer. The stop is taken from the robot's own flight record (its truth
+    and wheel states as it put them: the observer hears nothing from that host while it is cut off);
+    ``t_partition_s`` is the robot time of the cut (the last truth heard before it, advanced by the wall
+    time until ``ip link set down`` was called); ``v_stop_bound_s`` is :func:`watchdog_bound_s` plus
+    :func:`stop_bound_s`, not T_lost's. The actuator's stale brake and its "applied command forgotten" are
+    stamped with the wheel states it answers: it gets the queued ones after the heal."""
+
+    t_last_heard_s: float = math.nan  # stamp of the last truth the observer heard before the cut
+    cut_window_s: float = math.nan  # robot s the `ip link set down` took (the cut is somewhere in it)
+    watchdog_s: float = math.nan  # the robot's command watchdog (robot s without an applied command)
+    watchdog_after_s: float = math.nan  # its first wheel state with the watchdog tripped, robot s after
+    watchdog_bound_s: float = math.nan  # watchdog_s + 2 control ticks
+    watchdog_held: bool = False  # every wheel state from the trip to the heal says tripped
+    rim_at_trip_mps: list[float] = field(default_factory=list)  # the last wheel state before the trip
+    # The largest |v| and |omega| from the rest (rest_after_s) to the heal (the record).
+    max_v_partitioned_mps: float = math.nan
+    max_omega_partitioned_radps: float = math.nan
+    t_heal_s: float = math.nan  # robot time of the heal (the cut + speed x the wall time it lasted)
+    record_truth_n: int = 0  # truths in the robot's record after the cut (20 Hz of robot time)
+    observer_truth_in_partition: int = 0  # truths stamped inside the partition the observer heard later
+    actuator_forgot_after_s: float = math.nan  # "the robot's watchdog stopped the drives": applied forgotten
+
+
+def watchdog_bound_s() -> float:
+    """Robot s from the cut of the robot computer's link to the robot's watchdog tripping, at most.
+
+    The watchdog trips ``watchdog_s`` after the last applied wheel command. The cut stops them; one already
+    delivered may still be applied one control tick later, and the cut's robot time is estimated from the
+    last truth heard (its latency, about a tick, not counted): ``watchdog_s + 2 control_dt`` (plus the time
+    ``ip link set down`` took, added by the caller)."""
+    robot = RobotParams()
+    return robot.watchdog_s + 2.0 * robot.control_dt_s
+
+
+def stop_bound_s(rim_mps: list[float], v_mps: float, terrain: str) -> float:
+    """Robot s from the watchdog's trip to the speed under 1 cm/s, at most, for the drives' rim speeds
+    ``rim_mps`` (the last wheel state before the trip) and the body speed ``v_mps`` (the largest up to it).
+
+    The trip puts the drives to neutral (u = 0) and the spring brakes on, but each valve spool follows u
+    with its first-order lag: x(t) = x0 exp(-t / lag), and the pump's flow stops only when |x| falls below
+    the deadband, lag ln(x0 / deadband) later. x0 is the opening that gives the wheel's rim speed, from the
+    flow law (rim speed = v_top ((|x| - deadband) / (1 - deadband))^n, this machine's own constants per
+    wheel, the rim speed taken 3 sigma of sensor noise high). Once no flow drives them the brakes (9 kN m per
+    wheel, above what traction can take) stop the wheels and the ground decelerates the body by at least
+    mu_peak g tanh(0.01 / v_slip) down to 1 cm/s (rolling resistance only helps). Plus one frame period: the
+    truth is sampled at 20 Hz."""
+    robot = RobotParams()
+    ground = TERRAIN_PARAMS[terrain]
+    drives = wheel_drives(robot)
+    noise = 3.0 * robot.sensors.wheel_speed_noise_mps
+    flow_end = 0.0
+    for i, rim in enumerate(rim_mps):
+        db, n = float(drives.deadband[i]), float(drives.metering_exponent[i])
+        v_top = float(drives.q_max_m3ps[i]) * robot.body.wheel_radius_m / robot.drive.k_m_m3_per_rad
+        x0 = db + (1.0 - db) * min(1.0, (abs(rim) + noise) / v_top) ** (1.0 / n)
+        flow_end = max(flow_end, float(drives.lag_s[i]) * math.log(x0 / db))
+    decel = ground.traction_peak * G_MPS2 * math.tanh(STOPPED_V_MPS / ground.slip_speed_mps)
+    return flow_end + max(0.0, abs(v_mps) - STOPPED_V_MPS) / decel + robot.frame_period_s
+
+
+_FORGOT = re.compile(r"the robot's watchdog stopped the drives at ([0-9.]+) s")
+
+
+def _robot_record(path: Path) -> tuple[list[Truth], list[WheelState]]:
+    truth: list[Truth] = []
+    states: list[WheelState] = []
+    try:
+        for _topic, msg in read_record(path):
+            if isinstance(msg, Truth):
+                truth.append(msg)
+            elif isinstance(msg, WheelState):
+                states.append(msg)
+    except OSError:
+        pass
+    return truth, states
+
+
+def run_partition_robot(star: Star, dep: Deployment, spec: MultihostSpec) -> RobotPartitionResult:
+    """Take the robot computer's link down while driving: robot and actuator lose each other (both talk
+    through the router), the supervisor loses the robot's clock and poses. The robot's own command watchdog
+    must stop the drives; after the heal the supervisor must be latched, the robot at rest until the
+    acknowledge, and the mission must resume after it."""
+    params = load_params("paper").supervisor
+    robot = RobotParams()
+    res = RobotPartitionResult(
+        f"TLS; robot computer's link down (ip link set {star.hub_link(ROBOT_HOST)} down) "
+        f"for {spec.partition_s:g} robot s",
+        partition_s=spec.partition_s,
+        T_lost_s=params.T_lost_s,
+        watchdog_s=robot.watchdog_s,
+        load_before=loadavg(),
+    )
+    run = Run(star, dep, spec, "partition_robot")
+    # The robot records what it puts (the observer hears nothing from its host while it is cut off).
+    run.hosts.service_env["robot"] = {
+        "GOALREACH_RECORD_DIR": str(run.dir),
+        "GOALREACH_RECORD_TOPICS": "truth,wheel_state",
+        "GOALREACH_RECORD_TIMING": "false",
+    }
+    wall_per_robot_s = 1.0 / spec.speed
+    hub_if = star.hub_link(ROBOT_HOST)
+    link_down = False
+    t0 = math.nan
+    try:
+        with run.up() as (bus, obs):
+            sup_states: list[SupervisorState] = []
+            lock = threading.Lock()
+
+            def on_sup(item: Received) -> None:
+                if isinstance(item.msg, SupervisorState):
+                    with lock:
+                        sup_states.append(item.msg)
+
+            commands: list[tuple[float, float, float, str]] = []  # the supervisor's (stamp, v, omega, mode)
+
+            def on_command(item: Received) -> None:
+                if isinstance(item.msg, Command):
+                    with lock:
+                        commands.append(
+                            (item.msg.stamp_s, item.msg.v_mps, item.msg.omega_radps, str(item.msg.mode))
+                        )
+
+            bus.subscribe(Topic.SUPERVISOR, on_sup)
+            bus.subscribe(Topic.COMMAND, on_command)
+            mission_id = run.submit(_mission_body(spec, _goals(spec), "partition_robot"))
+            at = _wait_moving(obs, spec.partition_at_s, 60.0 * wall_per_robot_s + 60.0)
+            if at is None:
+                raise MultihostError("the robot never drove")
+            w_before = time.monotonic()
+            netns.set_link(star.hub, hub_if, up=False)
+            link_down = True
+            w_down = time.monotonic()
+            with run._lock:
+                w_heard, t_heard = run.last_heard or (w_before, at.stamp_s)
+            # The cut happened between w_before and w_down: in robot time from t0 (the last truth heard,
+            # advanced to w_before) to t0 + cut_window_s (advanced to w_down). Figures count from t0; the
+            # bounds add the window.
+            t0 = t_heard + spec.speed * max(0.0, w_before - w_heard)
+            res.cut_window_s = spec.speed * (w_down - w_before)
+            res.t_last_heard_s = t_heard
+            res.t_partition_s, res.v_partition_mps, res.omega_partition_radps = t0, at.v_mps, at.omega_radps
+            res.watchdog_bound_s = watchdog_bound_s() + res.cut_window_s
+            log.info("partition_robot: link down at robot time %.2f s, %.3f m/s", t0, at.v_mps)
+            time.sleep(spec.partition_s * wall_per_robot_s)
+            netns.set_link(star.hub, hub_if, up=True)
+            link_down = False
+            w_up = time.monotonic()
+            t_heal = t0 + spec.speed * (w_up - w_down)
+            res.t_heal_s = t_heal
+            log.info("partition_robot: link up at robot time %.2f s", t_heal)
+            with run._lock:
+                res.compute_tokens_left = sorted(
+                    {s for w, s, alive in run.tokens if w >= w_down and not alive}
+                )
+            # The robot should have stopped long before the heal: from the heal on its yaw rate stays under
+            # 0.01 rad/s (the observer cannot know the heal's value).
+            heal = after_heal(
+                obs,
+                t0=t0,
+                t_heal=t_heal,
+                omega_heal=0.0,
+                sup_states=sup_states,
+                drive=[],
+                lock=lock,
+                wall_per_robot_s=wall_per_robot_s,
+                latch_timeout_s=30.0,
+                commands=commands,
+            )
+            heal.copy_into(res)
+            with obs.lock:
+                res.observer_truth_in_partition = sum(1 for m in obs.truth if t0 < m.stamp_s < t_heal)
+                heard_after = any(m.stamp_s >= t_heal for m in obs.truth)
+            if not heard_after:
+                res.notes.append("the observer heard no truth after the heal")
+            res.acknowledged = acknowledge(run.api, mission_id)
+            res.resumed = _resumed(obs)
+    except (MultihostError, LaunchError, zenoh.ZError) as exc:
+        res.notes.append(str(exc))
+    finally:
+        if link_down:
+            netns.set_link(star.hub, hub_if, up=True)
+    # The record is complete once the robot has stopped (run.up's exit).
+    if math.isfinite(t0):
+        truth, states = _robot_record(run.dir / "robot.jsonl")
+        res.record_truth_n = sum(1 for m in truth if m.stamp_s >= t0)
+        if not truth:
+            res.notes.append("no flight record of the robot")
+        tripped = [w.stamp_s for w in states if w.stamp_s >= t0 and w.watchdog_tripped]
+        stop = stop_figures(truth, t0, [], tripped)
+        for f in fields(StopFigures):
+            setattr(res, f.name, getattr(stop, f.name))
+        res.stop_bound_s = math.nan  # no yaw bound here
+        if tripped:
+            t_trip = tripped[0]
+            res.watchdog_after_s = t_trip - t0
+            t_heal = res.t_heal_s if math.isfinite(res.t_heal_s) else math.inf
+            held = [w for w in states if t_trip <= w.stamp_s < t_heal]
+            res.watchdog_held = bool(held) and all(w.watchdog_tripped for w in held)
+            before = [w for w in states if w.stamp_s < t_trip]
+            v_up_to = [abs(m.v_mps) for m in truth if t0 - 0.1 <= m.stamp_s <= t_trip + 0.05]
+            if before and v_up_to:
+                res.rim_at_trip_mps = [round(v, 4) for v in before[-1].wheel_speed_mps]
+                res.v_stop_bound_s = res.watchdog_bound_s + stop_bound_s(
+                    list(before[-1].wheel_speed_mps), max(v_up_to), spec.terrain
+                )
+            if math.isfinite(res.rest_after_s):
+                still = [m for m in truth if t0 + res.rest_after_s <= m.stamp_s < t_heal]
+                if still:
+                    res.max_v_partitioned_mps = max(abs(m.v_mps) for m in still)
+                    res.max_omega_partitioned_radps = max(abs(m.omega_radps) for m in still)
+        try:
+            text = (run.dir / "actuator.log").read_text(errors="replace")
+        except OSError:
+            text = ""
+        forgot = [float(m.group(1)) for m in _FORGOT.finditer(text)]
+        forgot = [t for t in forgot if t >= t0]
+        res.actuator_forgot_after_s = forgot[0] - t0 if forgot else math.nan
+        stale = stale_brakes(run.dir / "actuator.log", t0)
+        res.actuator_brake_after_s = stale[0] - t0 if stale else math.nan
+    res.load_after = loadavg()
+    return res
 
 
 @dataclass
@@ -989,6 +1212,15 @@ def run_multihost(spec: MultihostSpec, progress: Callable[[str], None] | None = 
                     f"resumed {p.resumed}"
                 )
                 out["partition"] = asdict(p)
+            if "partition_robot" in spec.parts:
+                say("partition_robot: the robot computer's link down while driving ...")
+                pr = run_partition_robot(star, dep, spec)
+                say(
+                    f"partition_robot: watchdog after {pr.watchdog_after_s:.2f} s, "
+                    f"v < 1 cm/s after {pr.v_stopped_after_s:.2f} s (bound {pr.v_stop_bound_s:.2f}), "
+                    f"latched {pr.latched_after_heal}, resumed {pr.resumed}"
+                )
+                out["partition_robot"] = asdict(pr)
             if "restart" in spec.parts:
                 say("restart: the router killed and started again while driving ...")
                 rr = run_restart(star, dep, spec)
@@ -1126,6 +1358,67 @@ def tables(result: dict[str, Any]) -> str:
         if p["notes"]:
             rows.append(["notes", "; ".join(p["notes"])])
         parts.append(f"partition: {p['link']}\n\n" + markdown_table(["measure", "value"], rows))
+    pr = result.get("partition_robot")
+    if pr:
+        rows = [
+            [
+                "robot time of the cut (s) [window], v (m/s), omega (rad/s)",
+                f"{_n(pr['t_partition_s'], '.2f')} [{_n(pr['cut_window_s'], '.3f')}], "
+                f"{_n(pr['v_partition_mps'])}, {_n(pr['omega_partition_radps'])}",
+            ],
+            [
+                "robot's watchdog tripped after (s) [bound watchdog_s + 2 ticks + window]",
+                f"{_n(pr['watchdog_after_s'], '.2f')} [{_n(pr['watchdog_bound_s'], '.2f')}]",
+            ],
+            [
+                "speed below 1 cm/s after (s) [bound: + the valves' lag to the deadband, brakes, a frame]",
+                f"{_n(pr['v_stopped_after_s'], '.2f')} [{_n(pr['v_stop_bound_s'], '.2f')}]",
+            ],
+            ["rim speeds at the trip (m/s)", ", ".join(_n(v) for v in pr["rim_at_trip_mps"]) or "-"],
+            ["speed below 1 cm/s and yaw rate below 0.01 rad/s after (s)", _n(pr["stopped_after_s"], ".2f")],
+            ["at rest (1 s below 5 mm/s, 2 mrad/s) from (s)", _n(pr["rest_after_s"], ".2f")],
+            ["path after the cut (m)", _n(pr["distance_m"])],
+            [
+                "watchdog held until the heal; largest speed / yaw rate from the rest to the heal",
+                f"{_yes(pr['watchdog_held'])}; {_n(pr['max_v_partitioned_mps'])} m/s / "
+                f"{_n(pr['max_omega_partitioned_radps'], '.4f')} rad/s",
+            ],
+            [
+                "robot's record after the cut / truths inside the partition the observer heard later",
+                f"{pr['record_truth_n']} / {pr['observer_truth_in_partition']}",
+            ],
+            ["robot time of the heal (s)", _n(pr["t_heal_s"], ".2f")],
+            [
+                "actuator, on the queued wheel states after the heal: stale brake / applied forgotten, "
+                "stamped (s)",
+                f"{_n(pr['actuator_brake_after_s'], '.2f')} / {_n(pr['actuator_forgot_after_s'], '.2f')}",
+            ],
+            [
+                "supervisor's first BRAKE (s), reason",
+                f"{_n(pr['supervisor_brake_after_s'], '.2f')}, {pr['supervisor_reason'] or '-'}",
+            ],
+            [
+                "supervisor heard again after the heal (robot s)",
+                _n(pr["supervisor_back_after_heal_s"], ".2f"),
+            ],
+            ["tokens that left during the partition", ", ".join(pr["compute_tokens_left"]) or "none"],
+            ["latched after the heal", _yes(pr["latched_after_heal"])],
+            ["stayed at rest until the acknowledge", _yes(pr["stayed_at_rest"])],
+            [
+                "largest speed / yaw rate from the heal to the acknowledge",
+                f"{_n(pr['max_v_latched_mps'])} m/s / {_n(pr['max_omega_latched_radps'], '.4f')} rad/s",
+            ],
+            [
+                "supervisor's commands meanwhile (s, v, omega, mode)",
+                "; ".join(f"{c[0]}: {c[1]}, {c[2]}, {c[3]}" for c in pr["commands_latched"]) or "-",
+            ],
+            ["acknowledged through the API", _yes(pr["acknowledged"])],
+            ["mission resumed", _yes(pr["resumed"])],
+            ["load before / after", f"{pr['load_before']} / {pr['load_after']}"],
+        ]
+        if pr["notes"]:
+            rows.append(["notes", "; ".join(pr["notes"])])
+        parts.append(f"partition_robot: {pr['link']}\n\n" + markdown_table(["measure", "value"], rows))
     rr = result.get("restart")
     if rr:
         rows = [[s, _n(v, ".2f")] for s, v in sorted(rr["reconnect_after_s"].items(), key=lambda kv: kv[1])]

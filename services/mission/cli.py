@@ -74,9 +74,7 @@ def register(commands: Any, groups: dict[str, Any]) -> None:
     p.add_argument(
         "--port", type=int, default=None, help="dashboard port (default GOALREACH_HTTP_PORT or 8080)"
     )
-    p.add_argument(
-        "--sequence", choices=sorted(FIELD), default="asphalt", help="the paper's goal sequence"
-    )
+    p.add_argument("--sequence", choices=sorted(FIELD), default="asphalt", help="the paper's goal sequence")
     p.add_argument("--goals", help="'x,y;x,y;...' in metres instead of the paper's sequence")
     p.add_argument("--terrain", choices=TERRAINS, help="default: the sequence's terrain")
     p.add_argument("--fault", choices=FAULT_KINDS, default="pose_jump", help="'none' for a fault-free run")

@@ -176,3 +176,35 @@ def test_a_publisher_declared_during_total_loss_is_heard_once_the_loss_ends(
         assert consumer.stats.redeclared == {}, "the consumer heard its stream: nothing declared again"
         producer.close()
         consumer.close()
+
+
+@pytest.mark.integration
+def test_after_a_tcp_partition_longer_than_the_silence_bound_the_stream_is_heard_again(
+    tcp_udp_router: tuple[str, int],
+) -> None:
+    """The subscription is declared again while its link is down (the stream went silent); once the link
+    heals and the session reconnects, the stream must come back (a respelled key here was refused by the
+    access control of the four-host run and left the bus deaf: the exact key is kept over TCP)."""
+    tcp, _ = tcp_udp_router
+    port = int(tcp.rsplit(":", 1)[1])
+    heard: list[float] = []
+    with (
+        Relay(target=("127.0.0.1", port)) as relay,
+        open_session(BusSettings(connect=[tcp], connect_timeout_s=10.0)) as producer,
+        open_session(
+            BusSettings(connect=[f"tcp/127.0.0.1:{relay.listen_port}"], connect_timeout_s=10.0)
+        ) as cut,
+    ):
+        consumer = Bus(cut, "r1", "supervisor")
+        consumer.subscribe(Topic.CLOCK, lambda item: heard.append(time.monotonic()))
+        with Clocks(Bus(producer, "r1", "robot")):
+            assert wait(lambda: len(heard) >= 10, 5.0), "the stream flows before the partition"
+            relay.partition()
+            assert wait(lambda: consumer.stats.redeclared.get("clock", 0) >= 1, REDECLARE_AFTER_S + 3.0)
+            relay.heal()
+            healed = time.monotonic()
+            assert wait(lambda: bool(heard) and heard[-1] > healed, 10.0), "heard again after the heal"
+            assert wait(lambda: sum(1 for t in heard if t > healed) >= 20, 5.0)
+        ((topic, spelled, _),) = consumer.resubscriber.followed()
+        assert spelled == key("r1", Topic.CLOCK), "over TCP the exact key is kept"
+        consumer.close()
