@@ -19,9 +19,9 @@ multihost.py ``watchdog_bound_s``, ``stop_bound_s``), measured from the robot's 
 watchdog must hold until the heal, and after it the same latch, rest, acknowledge and resume as above.
 
 A child process, not this one: the experiment moves its main thread into the operator's namespace, and the
-Zenoh runtime threads it starts there would stay there for every later test of this process. About 18 s
-each; root only (skipped elsewhere with the reason). The experiment deletes its namespaces however it ends;
-the test checks that none is left.
+Zenoh runtime threads it starts there would stay there for every later test of this process. One run for
+both parts; root only (skipped elsewhere with the reason). The experiment deletes its namespaces however it
+ends; the test checks that none is left.
 """
 
 from __future__ import annotations
@@ -44,8 +44,8 @@ def _namespaces() -> set[str]:
     return {line.split()[0] for line in out.stdout.splitlines() if line.strip()}
 
 
-def _run_part(part: str, out: Path) -> dict[str, Any]:
-    """``goalreach experiment multihost --parts <part>`` as a child process; its result for the part."""
+def _run_parts(parts: str, out: Path) -> dict[str, Any]:
+    """``goalreach experiment multihost --parts <parts>`` as a child process; its result."""
     reason = why_no_netns()
     if reason:
         pytest.skip(reason)
@@ -57,7 +57,7 @@ def _run_part(part: str, out: Path) -> dict[str, Any]:
         "experiment",
         "multihost",
         "--parts",
-        part,
+        parts,
         "--goals",
         "2",
         "--speed",
@@ -66,16 +66,25 @@ def _run_part(part: str, out: Path) -> dict[str, Any]:
         str(out),
         "--json",
     ]
-    done = subprocess.run(argv, capture_output=True, text=True, timeout=150)
+    done = subprocess.run(argv, capture_output=True, text=True, timeout=240)
     left = sorted(n for n in _namespaces() - before if n.startswith("gr"))
     assert done.returncode == 0, done.stderr[-3000:]
     assert not left, f"namespaces left behind: {left}"
-    result: dict[str, Any] = json.loads(done.stdout)[part]
+    result: dict[str, Any] = json.loads(done.stdout)
     return result
 
 
-def test_compute_partition_by_link_down_brakes_latches_and_resumes_after_acknowledge(tmp_path: Path) -> None:
-    p = _run_part("partition", tmp_path / "out")
+@pytest.fixture(scope="module")
+def partitions(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    """Both partitions in one run of the experiment: one star of hosts and one set of identities (their
+    bring-up is a third of a part's wall time); each part still starts its own stack."""
+    return _run_parts("partition,partition_robot", tmp_path_factory.mktemp("multihost") / "out")
+
+
+def test_compute_partition_by_link_down_brakes_latches_and_resumes_after_acknowledge(
+    partitions: dict[str, Any],
+) -> None:
+    p = partitions["partition"]
     assert not p["notes"], p
     assert p["v_partition_mps"] > 0.1, p
     # Cut off from the supervisor, the actuator brakes on its own, within T_lost of robot time.
@@ -86,8 +95,10 @@ def test_compute_partition_by_link_down_brakes_latches_and_resumes_after_acknowl
     assert p["acknowledged"] and p["resumed"], f"the mission did not resume after the acknowledge: {p}"
 
 
-def test_robot_computer_partition_stops_by_the_robots_watchdog_latches_and_resumes(tmp_path: Path) -> None:
-    p = _run_part("partition_robot", tmp_path / "out")
+def test_robot_computer_partition_stops_by_the_robots_watchdog_latches_and_resumes(
+    partitions: dict[str, Any],
+) -> None:
+    p = partitions["partition_robot"]
     assert not p["notes"], p
     assert p["v_partition_mps"] > 0.1, p
     # Robot and actuator cannot reach each other: the robot's own watchdog stops the drives, on time.
