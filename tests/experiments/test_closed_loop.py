@@ -87,8 +87,9 @@ def test_pose_fault_is_detected_at_once_and_the_robot_returns_to_the_safe_site(t
 
 @needs_stack
 def test_same_seed_gives_the_same_run(tmp_path) -> None:
-    a = experiment(tmp_path / "a", "--terrain", "asphalt", "--goals", "1.5,1", "--seed", "9")
-    b = experiment(tmp_path / "b", "--terrain", "asphalt", "--goals", "1.5,1", "--seed", "9")
+    # A short goal with a turn in it: two runs of it are enough to see any nondeterminism in the loop.
+    a = experiment(tmp_path / "a", "--terrain", "asphalt", "--goals", "1,0.5", "--seed", "9")
+    b = experiment(tmp_path / "b", "--terrain", "asphalt", "--goals", "1,0.5", "--seed", "9")
     assert a["goals"] == b["goals"] and a["robot_s"] == b["robot_s"]
 
 
@@ -114,7 +115,7 @@ def test_an_announced_correction_replans_over_the_bus_without_a_brake(tmp_path) 
         "--terrain",
         "asphalt",
         "--goals",
-        "1.5,0;1.5,1.5",
+        "1,0;1,1",  # two 1 m legs: the correction on arrival at the first, the second reached after it
         "--fault",
         "pose_correction",
         "--fault-goal",

@@ -169,7 +169,7 @@ def settle(svc: MissionService) -> None:
         return not sup["latched"] and not live and sup["mode"] in ("RUN", "WARNING")
 
     try:
-        wait_until(free, 60.0, "no live mission and no latch", poll_s=1.0)
+        wait_until(free, 60.0, "no live mission and no latch", poll_s=0.25)
     except AssertionError as err:
         rows = svc.get("/api/v1/supervisor/transitions", params={"limit": 200}).json()["data"]
         log = [
@@ -789,12 +789,9 @@ def finished_mission(stack) -> dict:
     svc = stack.svc
     settle(svc)
     pose = robot_pose(svc)
-    m = submit(
-        svc,
-        [(pose["x"], pose["y"] + 1.5), (pose["x"] + 1.0, pose["y"] + 2.5)],
-        (pose["x"], pose["y"]),
-        name="for replay",
-    )
+    # One metre is some 30 samples of 10 Hz robot time: more than the replay test needs (10, and a slider
+    # that plays past 3), at half the drive of the two goals it had.
+    m = submit(svc, [(pose["x"], pose["y"] + 1.0)], (pose["x"], pose["y"]), name="for replay")
     wait_until(lambda: svc.mission(m["id"])["state"] in ENDED, 60.0, "the mission to end")
     # Replace the completed mission that the supervisor keeps watching by one that is cancelled (settle).
     pose = robot_pose(svc)

@@ -46,6 +46,43 @@ CLOCKS = {
 }
 
 
+# The demo comes first: it starts its own stack in lockstep (as fast as the machine allows), and the module's
+# last real_stack (realtime: router, five services and the mission service) would otherwise run beside it.
+@pytest.mark.skipif(not have_maps(SHIPPED_FFMAPS), reason="the demo runs the shipped feedforward maps")
+def test_demo_runs_to_the_results_table_in_lockstep(tmp_path) -> None:
+    port = free_port()
+    env = {**os.environ, "GOALREACH_LOG_LEVEL": "WARNING"}
+    cmd = [
+        sys.executable,
+        "-m",
+        "services.cli",
+        "demo",
+        "--lockstep",
+        "--exit-at-end",
+        "--json",
+        "--port",
+        str(port),
+        "--goals",
+        "2,0",  # one goal: the demo's whole path (fault on arrival, safe return) at a third of the time
+        # The stand-in: the demo's own path in 11 s instead of 91 s with the camera. Vision in the closed
+        # loop has its own, shorter test (tests/experiments/test_closed_loop.py).
+        "--localization",
+        "standin",
+        "--out",
+        str(tmp_path),
+    ]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
+    assert out.returncode == 0, out.stderr[-4000:]
+    result = json.loads(out.stdout.strip().splitlines()[-1])
+    # The default fault fires on arrival at the last goal, as in the paper's tables 7 and 8: the mission
+    # completes, the supervisor brakes on the faulty pose after it, and the robot returns to the safe site.
+    assert result["state"] == "completed", result
+    states = [g["state"] for g in result["mission"]["goals"]]
+    assert states == ["reached"], states
+    assert result["mission"]["safe_site"]["state"] == "reached" and result["rmse_m"] <= 0.10
+    assert (tmp_path / "mission.sqlite3").exists() and (tmp_path / "supervisor.log").exists()
+
+
 @pytest.fixture(scope="module", params=sorted(CLOCKS))
 def real_stack(request, tmp_path_factory) -> Iterator[tuple[str, MissionService]]:
     clock = request.param
@@ -122,6 +159,37 @@ def test_real_stack_mission_lifecycle_with_a_fault(real_stack) -> None:
     )
 
 
+def submit_once_released(svc: MissionService, body: dict) -> str:
+    """Submit ``body`` on the module's stack once the supervisor is free; the new mission's id.
+
+    The last test's mission completed, and a completed mission stays watched: a localization fault after it
+    (e.g. no pose for T_lost, 0.5 robot s or 125 wall ms at 4x, on a loaded machine) latches the supervisor
+    again, and nothing but an acknowledge releases it. Waiting for the latch to go by itself waited in vain
+    (seen: 60 s of ``latched``). As an operator would, the test acknowledges (refused while the robot still
+    brakes: tried again) until a new mission is accepted.
+    """
+    accepted: list[str] = []
+
+    def released_and_accepting() -> bool:
+        if svc.get("/api/v1/supervisor").json()["latched"]:
+            ack = svc.post("/api/v1/supervisor/acknowledge")
+            assert ack.status_code in (200, 202, 409), ack.text
+            return False
+        r = svc.post("/api/v1/missions", body)
+        assert r.status_code in (201, 409), r.text
+        if r.status_code == 201:
+            accepted.append(r.json()["id"])
+        return bool(accepted)
+
+    try:
+        wait_until(released_and_accepting, 60.0, "released, and the mission accepted", poll_s=0.25)
+    except AssertionError as err:
+        log = svc.get("/api/v1/supervisor/transitions", params={"limit": 30}).json()["data"]
+        rows = [(t["stamp_s"], t["mission_id"], t["to_mode"], t["reason"], t["detail"]) for t in log]
+        raise AssertionError(f"{err}; supervisor transitions, newest first: {rows}") from None
+    return accepted[0]
+
+
 @needs_chromium
 def test_real_stack_dashboard_shows_brake_then_safe_return_after_a_fault(real_stack, tmp_path) -> None:
     from playwright.sync_api import sync_playwright
@@ -137,11 +205,7 @@ def test_real_stack_dashboard_shows_brake_then_safe_return_after_a_fault(real_st
             page.fill("#token", TOKEN)
             page.dispatch_event("#token", "change")
             page.wait_for_selector('#link[data-state="up"]', timeout=20_000)
-            # The module's stack: the last test's acknowledge must have reached the supervisor's state.
-            wait_until(lambda: not svc.get("/api/v1/supervisor").json().get("latched"), 60.0, "unlatched")
-            r = svc.post("/api/v1/missions", {"goals": [{"x": 0.0, "y": 4.0}]})
-            assert r.status_code == 201, r.text
-            mid = r.json()["id"]
+            mid = submit_once_released(svc, {"goals": [{"x": 0.0, "y": 4.0}]})
             # The reference is null until the planner has answered a pose.
             wait_until(
                 lambda: (svc.get("/api/v1/telemetry").json()["reference"] or {}).get("v", 0.0) > 0.05,
@@ -165,38 +229,3 @@ def test_real_stack_dashboard_shows_brake_then_safe_return_after_a_fault(real_st
             wait_until(lambda: svc.mission(mid)["state"] == "completed", 60.0, "completed after acknowledge")
         finally:
             browser.close()
-
-
-@pytest.mark.skipif(not have_maps(SHIPPED_FFMAPS), reason="the demo runs the shipped feedforward maps")
-def test_demo_runs_to_the_results_table_in_lockstep(tmp_path) -> None:
-    port = free_port()
-    env = {**os.environ, "GOALREACH_LOG_LEVEL": "WARNING"}
-    cmd = [
-        sys.executable,
-        "-m",
-        "services.cli",
-        "demo",
-        "--lockstep",
-        "--exit-at-end",
-        "--json",
-        "--port",
-        str(port),
-        "--goals",
-        "2,0",  # one goal: the demo's whole path (fault on arrival, safe return) at a third of the time
-        # The stand-in: the demo's own path in 11 s instead of 91 s with the camera. Vision in the closed
-        # loop has its own, shorter test (tests/experiments/test_closed_loop.py).
-        "--localization",
-        "standin",
-        "--out",
-        str(tmp_path),
-    ]
-    out = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
-    assert out.returncode == 0, out.stderr[-4000:]
-    result = json.loads(out.stdout.strip().splitlines()[-1])
-    # The default fault fires on arrival at the last goal, as in the paper's tables 7 and 8: the mission
-    # completes, the supervisor brakes on the faulty pose after it, and the robot returns to the safe site.
-    assert result["state"] == "completed", result
-    states = [g["state"] for g in result["mission"]["goals"]]
-    assert states == ["reached"], states
-    assert result["mission"]["safe_site"]["state"] == "reached" and result["rmse_m"] <= 0.10
-    assert (tmp_path / "mission.sqlite3").exists() and (tmp_path / "supervisor.log").exists()

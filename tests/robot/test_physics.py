@@ -53,12 +53,13 @@ def test_soft_soil_needs_more_command_than_asphalt_for_the_same_speed() -> None:
         needed = {}
         for terrain in ("asphalt", "soft"):
             lo, hi = 0.0, 0.2
-            for _ in range(20):  # bisection on the body speed reached
+            for _ in range(12):  # bisection on the body speed reached, to 0.2 / 2**12 = 5e-5 of command
                 mid = 0.5 * (lo + hi)
                 v = step_response(terrain, mid, 6.0).body_v_mps
                 lo, hi = (mid, hi) if v < target else (lo, mid)
-            needed[terrain] = 0.5 * (lo + hi)
-        assert needed["soft"] > needed["asphalt"] * 1.01, f"target {target} m/s: {needed}"
+            needed[terrain] = (lo, hi)
+        # Compared bracket to bracket: the least soft soil can need against the most asphalt can need.
+        assert needed["soft"][0] > needed["asphalt"][1] * 1.01, f"target {target} m/s: {needed}"
 
 
 @pytest.mark.parametrize("terrain", ["asphalt", "soft"])
