@@ -12,11 +12,12 @@ import argparse
 import importlib
 import json
 import logging
-import math
 import os
 import sys
 from collections.abc import Callable, Sequence
 from typing import Any
+
+from services.cliformat import finite
 
 # Packages whose ``cli`` module adds subcommands; a package that does not exist yet is skipped.
 COMMAND_MODULES = (
@@ -68,21 +69,10 @@ Handler = Callable[[argparse.Namespace], int]
 def emit(result: dict[str, Any], as_json: bool, table: str | None = None) -> None:
     """Print a result: one JSON object with ``--json``, else a readable table (or indented JSON)."""
     if as_json:
-        sys.stdout.write(json.dumps(_finite(result)) + "\n")
+        sys.stdout.write(json.dumps(finite(result)) + "\n")
     else:
-        sys.stdout.write((table if table is not None else json.dumps(_finite(result), indent=2)) + "\n")
+        sys.stdout.write((table if table is not None else json.dumps(finite(result), indent=2)) + "\n")
     sys.stdout.flush()
-
-
-def _finite(value: Any) -> Any:
-    # JSON has no NaN or infinity; report them as null rather than emit invalid JSON.
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, dict):
-        return {k: _finite(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_finite(v) for v in value]
-    return value
 
 
 def markdown_table(headers: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:

@@ -9,6 +9,7 @@ class), so a package's ``cli.py`` gets all of this by calling ``add_parser`` as 
 from __future__ import annotations
 
 import argparse
+import math
 from typing import Any, NoReturn
 
 from shared.exitcodes import ExitCode
@@ -84,3 +85,15 @@ def service_parser(prog: str, description: str | None) -> argparse.ArgumentParse
     """A service's own parser (``python -m services.NAME``): this help format, argparse's usual errors
     (printed, exit 2), since nothing above it would print a :class:`UsageError`."""
     return argparse.ArgumentParser(prog=prog, description=description, formatter_class=HelpFormatter)
+
+
+def finite(value: Any) -> Any:
+    """``value`` with every non-finite float as None, through dicts, lists and tuples: JSON has no NaN or
+    infinity, so results report them as null rather than emit invalid JSON."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: finite(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [finite(v) for v in value]
+    return value

@@ -62,6 +62,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+from services.cliformat import finite
 from services.experiments.chaos import (
     STACK,
     ZERO_DRIVE_MPS,
@@ -835,7 +836,7 @@ def run_row(spec: ImpairSpec) -> dict[str, Any]:
     result: Any = run_partition(spec) if spec.partition else run_impaired(spec)
     head["load_after"] = _load()
     head["ended_utc"] = datetime.now(UTC).strftime("%Y-%m-%d %H:%M:%S")
-    head["result"] = _finite(asdict(result))
+    head["result"] = finite(asdict(result))
     return head
 
 
@@ -1045,16 +1046,6 @@ def plot_matrix(result: dict[str, Any], path: Path) -> str:
     return str(path)
 
 
-def _finite(obj: Any) -> Any:
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    if isinstance(obj, dict):
-        return {k: _finite(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_finite(v) for v in obj]
-    return obj
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
         prog="python -m services.experiments.impair",
@@ -1097,7 +1088,7 @@ def main(argv: list[str] | None = None) -> int:
     except RowSpecError as exc:
         ap.error(str(exc))
     result: Any = run_partition(spec) if a.partition else run_impaired(spec)
-    sys.stdout.write(json.dumps(_finite(asdict(result)), indent=2) + "\n")
+    sys.stdout.write(json.dumps(finite(asdict(result)), indent=2) + "\n")
     return 0
 
 

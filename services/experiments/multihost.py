@@ -75,6 +75,7 @@ from typing import Any
 
 import zenoh
 
+from services.cliformat import finite
 from services.deploy.init import Deployment, init, read_config
 from services.experiments import netns
 from services.experiments.chaos import (
@@ -424,17 +425,6 @@ def quantile_ms(values: list[float], q: float) -> float:
         return math.nan
     ordered = sorted(values)
     return 1e3 * ordered[min(len(ordered) - 1, int(q * len(ordered)))]
-
-
-def finite(obj: Any) -> Any:
-    """``obj`` with every non-finite float as None (JSON has no NaN)."""
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    if isinstance(obj, dict):
-        return {k: finite(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [finite(v) for v in obj]
-    return obj
 
 
 def _counters(star: Star) -> dict[str, int]:
@@ -1255,6 +1245,37 @@ def _yes(value: Any) -> str:
     return "yes" if value else "no"
 
 
+def _partition_table(part: str, p: dict[str, Any], rows: list[list[Any]]) -> str:
+    """A partition part's table: its own ``rows``, then what both partitions report after the heal."""
+    from services.cli import markdown_table
+
+    rows = [
+        *rows,
+        [
+            "supervisor's first BRAKE (s), reason",
+            f"{_n(p['supervisor_brake_after_s'], '.2f')}, {p['supervisor_reason'] or '-'}",
+        ],
+        ["supervisor heard again after the heal (robot s)", _n(p["supervisor_back_after_heal_s"], ".2f")],
+        ["tokens that left during the partition", ", ".join(p["compute_tokens_left"]) or "none"],
+        ["latched after the heal", _yes(p["latched_after_heal"])],
+        ["stayed at rest until the acknowledge", _yes(p["stayed_at_rest"])],
+        [
+            "largest speed / yaw rate from the heal to the acknowledge",
+            f"{_n(p['max_v_latched_mps'])} m/s / {_n(p['max_omega_latched_radps'], '.4f')} rad/s",
+        ],
+        [
+            "supervisor's commands meanwhile (s, v, omega, mode)",
+            "; ".join(f"{c[0]}: {c[1]}, {c[2]}, {c[3]}" for c in p["commands_latched"]) or "-",
+        ],
+        ["acknowledged through the API", _yes(p["acknowledged"])],
+        ["mission resumed", _yes(p["resumed"])],
+        ["load before / after", f"{p['load_before']} / {p['load_after']}"],
+    ]
+    if p["notes"]:
+        rows.append(["notes", "; ".join(p["notes"])])
+    return f"{part}: {p['link']}\n\n" + markdown_table(["measure", "value"], rows)
+
+
 def tables(result: dict[str, Any]) -> str:
     """One readable table per part."""
     from services.cli import markdown_table
@@ -1335,29 +1356,8 @@ def tables(result: dict[str, Any]) -> str:
             ["at rest (1 s below 5 mm/s, 2 mrad/s) from (s)", _n(p["rest_after_s"], ".2f")],
             ["path after the partition (m)", _n(p["distance_m"])],
             ["v at the heal (m/s)", _n(p["v_at_heal_mps"])],
-            [
-                "supervisor's first BRAKE (s), reason",
-                f"{_n(p['supervisor_brake_after_s'], '.2f')}, {p['supervisor_reason'] or '-'}",
-            ],
-            ["supervisor heard again after the heal (robot s)", _n(p["supervisor_back_after_heal_s"], ".2f")],
-            ["tokens that left during the partition", ", ".join(p["compute_tokens_left"]) or "none"],
-            ["latched after the heal", _yes(p["latched_after_heal"])],
-            ["stayed at rest until the acknowledge", _yes(p["stayed_at_rest"])],
-            [
-                "largest speed / yaw rate from the heal to the acknowledge",
-                f"{_n(p['max_v_latched_mps'])} m/s / {_n(p['max_omega_latched_radps'], '.4f')} rad/s",
-            ],
-            [
-                "supervisor's commands meanwhile (s, v, omega, mode)",
-                "; ".join(f"{c[0]}: {c[1]}, {c[2]}, {c[3]}" for c in p["commands_latched"]) or "-",
-            ],
-            ["acknowledged through the API", _yes(p["acknowledged"])],
-            ["mission resumed", _yes(p["resumed"])],
-            ["load before / after", f"{p['load_before']} / {p['load_after']}"],
         ]
-        if p["notes"]:
-            rows.append(["notes", "; ".join(p["notes"])])
-        parts.append(f"partition: {p['link']}\n\n" + markdown_table(["measure", "value"], rows))
+        parts.append(_partition_table("partition", p, rows))
     pr = result.get("partition_robot")
     if pr:
         rows = [
@@ -1393,32 +1393,8 @@ def tables(result: dict[str, Any]) -> str:
                 "stamped (s)",
                 f"{_n(pr['actuator_brake_after_s'], '.2f')} / {_n(pr['actuator_forgot_after_s'], '.2f')}",
             ],
-            [
-                "supervisor's first BRAKE (s), reason",
-                f"{_n(pr['supervisor_brake_after_s'], '.2f')}, {pr['supervisor_reason'] or '-'}",
-            ],
-            [
-                "supervisor heard again after the heal (robot s)",
-                _n(pr["supervisor_back_after_heal_s"], ".2f"),
-            ],
-            ["tokens that left during the partition", ", ".join(pr["compute_tokens_left"]) or "none"],
-            ["latched after the heal", _yes(pr["latched_after_heal"])],
-            ["stayed at rest until the acknowledge", _yes(pr["stayed_at_rest"])],
-            [
-                "largest speed / yaw rate from the heal to the acknowledge",
-                f"{_n(pr['max_v_latched_mps'])} m/s / {_n(pr['max_omega_latched_radps'], '.4f')} rad/s",
-            ],
-            [
-                "supervisor's commands meanwhile (s, v, omega, mode)",
-                "; ".join(f"{c[0]}: {c[1]}, {c[2]}, {c[3]}" for c in pr["commands_latched"]) or "-",
-            ],
-            ["acknowledged through the API", _yes(pr["acknowledged"])],
-            ["mission resumed", _yes(pr["resumed"])],
-            ["load before / after", f"{pr['load_before']} / {pr['load_after']}"],
         ]
-        if pr["notes"]:
-            rows.append(["notes", "; ".join(pr["notes"])])
-        parts.append(f"partition_robot: {pr['link']}\n\n" + markdown_table(["measure", "value"], rows))
+        parts.append(_partition_table("partition_robot", pr, rows))
     rr = result.get("restart")
     if rr:
         rows = [[s, _n(v, ".2f")] for s, v in sorted(rr["reconnect_after_s"].items(), key=lambda kv: kv[1])]

@@ -10,6 +10,7 @@ import socket
 import threading
 import time
 from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 
 import pytest
 import zenoh
@@ -65,6 +66,21 @@ def tcp_udp_router() -> Iterator[tuple[str, int]]:
         group.stop()
 
 
+@contextmanager
+def through_relay(tcp: str, relay: Relay) -> Iterator[tuple[Relay, zenoh.Session, zenoh.Session]]:
+    """``relay`` started, a session straight to the router's ``tcp`` endpoint and one through the relay
+    (over UDP when the relay is a UDP one)."""
+    scheme = "udp" if relay.udp else "tcp"
+    with (
+        relay,
+        open_session(BusSettings(connect=[tcp], connect_timeout_s=10.0)) as direct,
+        open_session(
+            BusSettings(connect=[f"{scheme}/127.0.0.1:{relay.listen_port}"], connect_timeout_s=10.0)
+        ) as relayed,
+    ):
+        yield relay, direct, relayed
+
+
 class Clocks:
     """Puts a clock message every 20 ms on a thread until stopped."""
 
@@ -95,13 +111,7 @@ def test_a_subscriber_declared_during_total_loss_hears_the_stream_once_declared_
 ) -> None:
     tcp, udp = tcp_udp_router
     heard: list[float] = []
-    with (
-        Relay(target=("127.0.0.1", udp), udp=True, seed=0) as relay,
-        open_session(BusSettings(connect=[tcp], connect_timeout_s=10.0)) as producer,
-        open_session(
-            BusSettings(connect=[f"udp/127.0.0.1:{relay.listen_port}"], connect_timeout_s=10.0)
-        ) as lossy,
-    ):
+    with through_relay(tcp, Relay(target=("127.0.0.1", udp), udp=True, seed=0)) as (relay, producer, lossy):
         consumer = Bus(lossy, "r1", "supervisor")
         with Clocks(Bus(producer, "r1", "robot")):
             time.sleep(0.5)
@@ -154,13 +164,7 @@ def test_a_publisher_declared_during_total_loss_is_heard_once_the_loss_ends(
 ) -> None:
     tcp, udp = tcp_udp_router
     heard: list[float] = []
-    with (
-        Relay(target=("127.0.0.1", udp), udp=True, seed=0) as relay,
-        open_session(BusSettings(connect=[tcp], connect_timeout_s=10.0)) as plain,
-        open_session(
-            BusSettings(connect=[f"udp/127.0.0.1:{relay.listen_port}"], connect_timeout_s=10.0)
-        ) as lossy,
-    ):
+    with through_relay(tcp, Relay(target=("127.0.0.1", udp), udp=True, seed=0)) as (relay, plain, lossy):
         consumer = Bus(plain, "r1", "supervisor")
         consumer.subscribe(Topic.CLOCK, lambda item: heard.append(time.monotonic()))
         producer = Bus(lossy, "r1", "robot")
@@ -188,13 +192,7 @@ def test_after_a_tcp_partition_longer_than_the_silence_bound_the_stream_is_heard
     tcp, _ = tcp_udp_router
     port = int(tcp.rsplit(":", 1)[1])
     heard: list[float] = []
-    with (
-        Relay(target=("127.0.0.1", port)) as relay,
-        open_session(BusSettings(connect=[tcp], connect_timeout_s=10.0)) as producer,
-        open_session(
-            BusSettings(connect=[f"tcp/127.0.0.1:{relay.listen_port}"], connect_timeout_s=10.0)
-        ) as cut,
-    ):
+    with through_relay(tcp, Relay(target=("127.0.0.1", port))) as (relay, producer, cut):
         consumer = Bus(cut, "r1", "supervisor")
         consumer.subscribe(Topic.CLOCK, lambda item: heard.append(time.monotonic()))
         with Clocks(Bus(producer, "r1", "robot")):
