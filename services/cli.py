@@ -161,11 +161,20 @@ def _cmd_up(args: argparse.Namespace) -> int:
         except LaunchError as exc:
             sys.stderr.write(f"goalreach up: {exc}\n")
             return ExitCode.BAD_INPUT
+        shared = bool(args.shared_simulator)
         if args.secure is not None:
             return secure_fleet_up(
-                settings, args.secure, router_listen=listen, services=services, robots=robots
+                settings,
+                args.secure,
+                router_listen=listen,
+                services=services,
+                robots=robots,
+                shared_simulator=shared,
             )
-        return up(settings, router_listen=listen, services=services, robots=robots)
+        return up(settings, router_listen=listen, services=services, robots=robots, shared_simulator=shared)
+    if args.shared_simulator:
+        sys.stderr.write("goalreach up: --shared-simulator simulates the robots of --robots; give --robots\n")
+        return ExitCode.BAD_INPUT
     if args.secure is not None:
         from services.deploy.secure import secure_up
 
@@ -244,6 +253,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--robots",
         metavar="N|IDS",
         help="a fleet: N robots r1..rN, or comma-separated ids; one stack each, one mission service for all",
+    )
+    p.add_argument(
+        "--shared-simulator",
+        action="store_true",
+        help="with --robots: one process simulates every robot (each its own world, keys, watchdog and, "
+        "with --secure, identity) instead of one process per robot; the services above are unchanged",
     )
     p.add_argument(
         "--secure", nargs="?", const="", metavar="DIR", help="TLS, identities and ACL of DIR (default: fresh)"

@@ -124,6 +124,9 @@ FLEET_WIDE = ("mission",)
 # Services that run once per robot, in start order.
 ROBOT_SERVICES = tuple(name for name in SERVICE_ORDER if name not in FLEET_WIDE)
 MAX_ROBOTS = 256
+# The robots of the one simulator process of ``up --robots N --shared-simulator`` (services/robot).
+SIM_ROBOTS_ENV = "GOALREACH_SIM_ROBOTS"
+SIM_CONFIGS_ENV = "GOALREACH_SIM_ZENOH_CONFIGS"
 
 
 def parse_robots(spec: str) -> list[str]:
@@ -147,7 +150,7 @@ def parse_robots(spec: str) -> list[str]:
 
 
 def fleet_plan(
-    settings: Settings, robots: Sequence[str], services: Sequence[str]
+    settings: Settings, robots: Sequence[str], services: Sequence[str], shared_simulator: bool = False
 ) -> list[tuple[str, str, dict[str, str]]]:
     """``(process name, service, environment)`` of every process of a fleet, in start order.
 
@@ -158,11 +161,23 @@ def fleet_plan(
     different sites. The seed is ``seed + index`` so that the robots' sensor noise differs (r1 keeps the
     single-robot seed). The fleet-wide services (the mission service) come last and serve every robot
     (``GOALREACH_FLEET``), with the first robot as the default of today's API paths.
+
+    With ``shared_simulator``, one process ``robot`` simulates every robot (``GOALREACH_SIM_ROBOTS``;
+    :mod:`services.robot.fleet`, robot i again with ``seed + i``) instead of one ``robot.<id>`` each.
     """
     plan: list[tuple[str, str, dict[str, str]]] = []
+    per_robot = [name for name in services if name not in FLEET_WIDE]
+    if shared_simulator and "robot" in per_robot:
+        per_robot.remove("robot")
+        sim_env = {
+            "GOALREACH_ROBOT_ID": robots[0],
+            "GOALREACH_SEED": str(settings.seed),
+            SIM_ROBOTS_ENV: ",".join(robots),
+        }
+        plan.append(("robot", "robot", sim_env))
     for i, rid in enumerate(robots):
         env = {"GOALREACH_ROBOT_ID": rid, "GOALREACH_SEED": str(settings.seed + i)}
-        plan += [(f"{name}.{rid}", name, env) for name in services if name not in FLEET_WIDE]
+        plan += [(f"{name}.{rid}", name, env) for name in per_robot]
     fleet_env = {"GOALREACH_ROBOT_ID": robots[0], "GOALREACH_FLEET": ",".join(robots)}
     plan += [(name, name, fleet_env) for name in services if name in FLEET_WIDE]
     return plan
@@ -195,11 +210,12 @@ def start_stack(
     router_args: Sequence[str] = (),
     service_env: Mapping[str, Mapping[str, str]] | None = None,
     robots: Sequence[str] | None = None,
+    shared_simulator: bool = False,
 ) -> None:
     """Start a router (unless ``router_listen`` is None) and ``services`` into ``group``.
 
     With ``robots`` (``goalreach up --robots``), the per-robot services once per robot and the mission
-    service once for all of them (:func:`fleet_plan`).
+    service once for all of them (:func:`fleet_plan`; ``shared_simulator``: one process simulates them all).
 
     With ``log_dir`` each process logs to ``<log_dir>/<name>.log`` instead of the terminal.
     ``router_args`` are added to the router's command line and ``service_env[name]`` to one service's
@@ -224,7 +240,7 @@ def start_stack(
         wait_port(host, port, 15.0)
     if robots is not None:
         # A fleet: one stack per robot and one mission service (fleet_plan); service_env by process name.
-        for proc_name, name, own in fleet_plan(settings, robots, services):
+        for proc_name, name, own in fleet_plan(settings, robots, services, shared_simulator):
             own_env = {**env, **own, **(control if name in CONTROL_PROCESSES else {})}
             own_env.update((service_env or {}).get(proc_name, {}))
             argv = service_argv(name, (service_args or {}).get(name, ()))
@@ -247,6 +263,7 @@ def up(
     router_args: Sequence[str] = (),
     service_env: Mapping[str, Mapping[str, str]] | None = None,
     robots: Sequence[str] | None = None,
+    shared_simulator: bool = False,
 ) -> int:
     """Run the stack in the foreground until Ctrl-C, SIGTERM or a child's exit; then stop everything."""
     stop = stop_event_on_signals(log, "stopping everything")  # the finally below stops the children
@@ -264,6 +281,7 @@ def up(
             router_args=router_args,
             service_env=service_env,
             robots=robots,
+            shared_simulator=shared_simulator,
         )
         log.info(
             "up: %s%s (%s clock, speed %g)",
@@ -295,6 +313,7 @@ def secure_fleet_up(
     router_listen: str | None,
     services: Sequence[str],
     robots: Sequence[str],
+    shared_simulator: bool = False,
 ) -> int:
     """``goalreach up --secure [DIR] --robots ...``: a fleet with every process under its own identity.
 
@@ -322,7 +341,12 @@ def secure_fleet_up(
         if missing:
             raise DeployError(f"{dep.directory} has no identities for robots {', '.join(missing)}")
         env: dict[str, dict[str, str]] = {}
-        for proc_name, name, own in fleet_plan(settings, robots, services):
+        for proc_name, name, own in fleet_plan(settings, robots, services, shared_simulator):
+            if SIM_ROBOTS_ENV in own:
+                # The shared simulator opens one session per robot, each under that robot's own identity.
+                configs = ",".join(f"{r}={dep.client_config(name, r)}" for r in robots)
+                env[proc_name] = {SIM_CONFIGS_ENV: configs}
+                continue
             rid = None if name in acl.FLEET_SERVICES else own["GOALREACH_ROBOT_ID"]
             env[proc_name] = {"GOALREACH_ZENOH_CONFIG": str(dep.client_config(name, rid))}
         connect = [tls_endpoint(ep) for ep in settings.bus.connect]
@@ -342,4 +366,5 @@ def secure_fleet_up(
         router_args=["--config", str(dep.router_config())],
         service_env=env,
         robots=robots,
+        shared_simulator=shared_simulator,
     )

@@ -41,7 +41,7 @@ from __future__ import annotations
 
 import logging
 import threading
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
@@ -59,20 +59,22 @@ ENV_PREFIX = "GOALREACH_METRICS_"
 
 
 class BusCollector(Collector):
-    """Reads a bus's :class:`~shared.bus.BusStats` at every scrape."""
+    """Reads buses' :class:`~shared.bus.BusStats` at every scrape: one service's, or one per robot of a
+    process that serves several robots (:mod:`services.robot.fleet`), each family once with every robot's
+    samples (a family repeated in one exposition is an error to Prometheus' parser)."""
 
     def __init__(self, stats: Callable[[], BusStats], service: str, robot_id: str) -> None:
-        self._stats = stats
-        self._labels = [service, robot_id]
+        self._sources: list[tuple[Callable[[], BusStats], list[str]]] = [(stats, [service, robot_id])]
+
+    def add(self, stats: Callable[[], BusStats], service: str, robot_id: str) -> None:
+        """Export one more bus (another robot of the same process)."""
+        self._sources.append((stats, [service, robot_id]))
 
     def collect(self) -> Iterator[Metric]:
-        stats = self._stats()
         names = ["service", "robot_id", "topic"]
         received = CounterMetricFamily(
             "goalreach_bus_messages_received", "messages decoded and handed to the service", labels=names
         )
-        for topic, n in sorted(dict(stats.received).items()):
-            received.add_metric([*self._labels, topic], n)
         dropped = CounterMetricFamily(
             "goalreach_bus_messages_dropped",
             "messages dropped before the service saw them (oversize: over the topic's cap; wrong_key: not "
@@ -80,68 +82,90 @@ class BusCollector(Collector):
             "malformed: failed validation)",
             labels=[*names, "reason"],
         )
-        for reason, table in stats.drops().items():
-            for topic, n in sorted(table.items()):
-                dropped.add_metric([*self._labels, topic, reason], n)
         rejected = CounterMetricFamily(
             "goalreach_bus_messages_rejected",
             "messages the service decoded and then refused (a stamp against the robot clock, a wheel "
             "command answering no recent state)",
             labels=[*names, "reason"],
         )
-        for reason, table in sorted(dict(stats.rejected).items()):
-            for topic, n in sorted(dict(table).items()):
-                rejected.add_metric([*self._labels, topic, reason], n)
         forgotten = CounterMetricFamily(
             "goalreach_bus_publishers_forgotten",
             "publishers the replay windows evicted, least recently heard first",
             labels=names,
         )
-        for topic, n in sorted(stats.forgotten().items()):
-            forgotten.add_metric([*self._labels, topic], n)
         redeclared = CounterMetricFamily(
             "goalreach_bus_subscriptions_redeclared",
             "stream subscriptions declared again after a silence (shared.bus.Resubscriber)",
             labels=names,
         )
-        for topic, n in sorted(dict(stats.redeclared).items()):
-            redeclared.add_metric([*self._labels, topic], n)
         spent = CounterMetricFamily(
             "goalreach_bus_callback_seconds", "wall seconds in the service's handlers", labels=names
         )
-        for topic, s in sorted(dict(stats.callback_s).items()):
-            spent.add_metric([*self._labels, topic], s)
         longest = GaugeMetricFamily(
             "goalreach_bus_callback_max_seconds", "the longest single handler call", labels=names
         )
-        for topic, s in sorted(dict(stats.callback_max_s).items()):
-            longest.add_metric([*self._labels, topic], s)
+        for source, labels in self._sources:
+            stats = source()
+            for topic, n in sorted(dict(stats.received).items()):
+                received.add_metric([*labels, topic], n)
+            for reason, table in stats.drops().items():
+                for topic, n in sorted(table.items()):
+                    dropped.add_metric([*labels, topic, reason], n)
+            for reason, rtable in sorted(dict(stats.rejected).items()):
+                for topic, n in sorted(dict(rtable).items()):
+                    rejected.add_metric([*labels, topic, reason], n)
+            for topic, n in sorted(stats.forgotten().items()):
+                forgotten.add_metric([*labels, topic], n)
+            for topic, n in sorted(dict(stats.redeclared).items()):
+                redeclared.add_metric([*labels, topic], n)
+            for topic, sec in sorted(dict(stats.callback_s).items()):
+                spent.add_metric([*labels, topic], sec)
+            for topic, sec in sorted(dict(stats.callback_max_s).items()):
+                longest.add_metric([*labels, topic], sec)
         yield from (received, dropped, rejected, forgotten, redeclared, spent, longest)
 
 
 class InfoCollector(Collector):
-    """``goalreach_service_info{service, robot_id, clock} 1``: which service a scrape or file is from."""
+    """``goalreach_service_info{service, robot_id, clock} 1``: which service a scrape or file is from (one
+    sample per robot the process serves)."""
 
     def __init__(self, service: str, robot_id: str, clock: str) -> None:
-        self._values = [service, robot_id, clock]
+        self._values = [[service, robot_id, clock]]
+
+    def add(self, service: str, robot_id: str, clock: str) -> None:
+        self._values.append([service, robot_id, clock])
 
     def collect(self) -> Iterator[Metric]:
         info = GaugeMetricFamily(
             "goalreach_service_info", "1 while the service runs", labels=["service", "robot_id", "clock"]
         )
-        info.add_metric(self._values, 1.0)
+        for values in self._values:
+            info.add_metric(values, 1.0)
         yield info
 
 
 def service_registry(
-    stats: Callable[[], BusStats], service: str, robot_id: str, clock: str
+    stats: Callable[[], BusStats],
+    service: str,
+    robot_id: str,
+    clock: str,
+    more: Sequence[tuple[Callable[[], BusStats], str]] = (),
 ) -> CollectorRegistry:
-    """One service's registry (not prometheus_client's global one: a test process starts many)."""
+    """One service's registry (not prometheus_client's global one: a test process starts many).
+
+    ``more``: the buses of further robots the same process serves, ``(stats, robot_id)`` each (one
+    process simulating several robots, :mod:`services.robot.fleet`).
+    """
     from prometheus_client import PlatformCollector, ProcessCollector
 
     registry = CollectorRegistry()
-    registry.register(BusCollector(stats, service, robot_id))
-    registry.register(InfoCollector(service, robot_id, clock))
+    buses = BusCollector(stats, service, robot_id)
+    info = InfoCollector(service, robot_id, clock)
+    for more_stats, more_id in more:
+        buses.add(more_stats, service, more_id)
+        info.add(service, more_id, clock)
+    registry.register(buses)
+    registry.register(info)
     ProcessCollector(registry=registry)
     PlatformCollector(registry=registry)
     return registry

@@ -143,6 +143,17 @@ def register(commands: Any, groups: dict[str, Any]) -> None:
         metavar="N",
         help="run the control processes at nice N, e.g. -10 (needs root or CAP_SYS_NICE; default unchanged)",
     )
+    p.add_argument(
+        "--shared-simulator",
+        action="store_true",
+        help="one process simulates every robot (up --shared-simulator) instead of one process each",
+    )
+    p.add_argument(
+        "--traffic-seconds",
+        type=float,
+        default=10.0,
+        help="wall seconds of bus-traffic counting after each deadline window (default 10; 0: none)",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_fleet)
 
@@ -601,7 +612,11 @@ def _fleet(args: argparse.Namespace) -> int:
         seed=args.seed,
         out_dir=args.out,
         control_nice=args.control_nice,
+        shared_simulator=args.shared_simulator,
+        traffic_s=args.traffic_seconds,
     )
+    if not spec.traffic_s >= 0:
+        raise SystemExit("goalreach experiment fleet: --traffic-seconds must be 0 or more")
     try:
         result = run_fleet(spec)
     except FleetError as exc:

@@ -17,23 +17,29 @@ delays cannot cause one:
   1.5 T_s apart in robot time (it evaluates once per reference, every T_s);
 - ``stale``: the actuator's staleness guard braked (no fresh supervisor command, more than 3 T_s old), one
   count per episode (its "no fresh command" warning);
-- ``watchdog``: the robot's command watchdog tripped (no wheel command for 0.2 s of robot time): rising
-  edges of ``watchdog_tripped`` in its wheel states (seen by the observer, which can only miss one);
+- ``watchdog``: the robot's command watchdog tripped (no wheel command for 0.2 s of robot time): the
+  robot's own "command watchdog tripped" warning, one per rising edge, naming the robot;
 - ``resync``: the robot's real-time loop fell more than 50 ticks (0.5 s) behind the wall clock and dropped
-  the backlog ("resynchronising" warning);
+  the backlog ("resynchronising" warning; with the shared simulator one line names every robot it held
+  back, and each of them counts it);
 - ``brakes``: a supervisor transition to BRAKE (no fault was injected, so every brake is a missed deadline
-  of the pose or reference stream).
+  of the pose or reference stream), heard on the transition events.
 
 Reported beside it: the sensor-to-command latency p50 / p99 / max, and the robot-time rate (robot seconds
 per wall second; 1.0 at speed 1 means the simulation kept up).
 
 Traffic: a wildcard subscriber on ``goalreach/**`` counts every message put on the router and its bytes
-(payload only: Zenoh adds a few bytes of framing per message) per robot and topic. That is the router's
-ingress; its egress is each message times the sessions that subscribe to it, which the contract table
-(``services/deploy/acl.py``) gives per topic. The counting subscriber is one more session on the router
-(about what one more mission service costs). CPU: the busy share of the machine's cores from
-``/proc/stat`` and, per process of the stack, its user + system time from ``/proc/<pid>/stat``, in cores.
-The machine may be shared: the 1-minute load average before and after each run goes in the result.
+(payload only: Zenoh adds a few bytes of framing per message) per robot and topic, in a window of its own
+(``traffic_s``) *after* the deadline window: it hears every message of every robot, so the router sends
+each message once more and one Python process decodes them all (at 10 robots 3,400 messages a second),
+load that would otherwise fall inside the window it measures. The deadline window hears only the
+transition events. The router's ingress is what it counts; its egress is each message times the sessions
+that subscribe to it, which the contract table (``services/deploy/acl.py``) gives per topic. CPU: the busy
+share of the machine's cores from ``/proc/stat`` and, per process of the stack, its user + system time
+from ``/proc/<pid>/stat``, in cores; with the shared simulator (``shared_simulator``: one process
+simulates every robot, :mod:`services.robot.fleet`) its CPU is shared out evenly among the robots in
+"cores per robot". The machine may be shared: the 1-minute load average before and after each run goes
+in the result.
 """
 
 from __future__ import annotations
@@ -57,6 +63,7 @@ from services.deploy.acl import CONTRACT
 from services.experiments.sequences import FIELD
 from services.experiments.timing import read_timing
 from services.launcher import ROBOT_SERVICES, LaunchError, ProcessGroup, start_stack
+from services.robot.node import RESYNC_LINE, WATCHDOG_LINE
 from shared.bus import AliveSet, Bus, open_session
 from shared.keys import Topic
 from shared.net import free_port
@@ -70,8 +77,10 @@ STACK = tuple(s for s in ROBOT_SERVICES if s != "camera")
 T_S = 0.05  # the supervisor's sampling period (paper table), s of robot time
 SKIP_FACTOR = 1.5
 STALE_LINE = "no fresh command"
-RESYNC_LINE = "resynchronising"
-WATCHDOG_ON = b'"watchdog_tripped":true'
+# "<robot id>: command watchdog tripped at ..." (services/robot/node.py), in the robot's log.
+WATCHDOG_RE = re.compile(rf"(\S+): {re.escape(WATCHDOG_LINE)}")
+# "... resynchronising (r1, r2)": the robots one pacing loop held back.
+RESYNC_RE = re.compile(rf"{re.escape(RESYNC_LINE)} \(([^)]*)\)")
 TOKEN = "fleet-experiment-token"
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 
@@ -92,50 +101,59 @@ class FleetSpec:
     # Nice level of the control processes (shared.priority.CONTROL_PROCESSES), None = unchanged: with -10
     # the control loop runs ahead of the mission service and the observer when the cores are contended.
     control_nice: int | None = None
+    # One process simulates every robot (goalreach up --robots N --shared-simulator) instead of one each.
+    shared_simulator: bool = False
+    # Wall seconds of traffic counting after the deadline window (module docstring); 0 = none.
+    traffic_s: float = 10.0
 
 
 @dataclass
 class _RobotObs:
-    """What the observer saw of one robot inside the window."""
+    """What the observer heard of one robot: brakes inside the deadline window, traffic in its own."""
 
     messages: dict[str, int] = field(default_factory=lambda: defaultdict(int))
     bytes: dict[str, int] = field(default_factory=lambda: defaultdict(int))
-    watchdog: int = 0
-    watchdog_on: bool = False
     brakes: int = 0
 
 
 class Observer:
-    """The wildcard subscriber: traffic per robot and topic, watchdog edges, brakes."""
+    """Brakes from the transition events (:meth:`on_transition`), and traffic per robot and topic from a
+    wildcard subscriber (:meth:`on_sample`, declared only for the traffic window)."""
 
     def __init__(self) -> None:
         self.lock = threading.Lock()
         self.counting = False
         self.robots: dict[str, _RobotObs] = defaultdict(_RobotObs)
+        self.traffic: dict[str, _RobotObs] = defaultdict(_RobotObs)
 
-    def on_sample(self, sample: Any) -> None:
+    @staticmethod
+    def _split(sample: Any) -> tuple[str, str] | None:
         parts = str(sample.key_expr).split("/")
         if len(parts) < 3 or parts[1] == "@":
+            return None
+        return parts[1], parts[2]
+
+    def on_transition(self, sample: Any) -> None:
+        where = self._split(sample)
+        if where is None:
             return
-        rid, topic = parts[1], parts[2]
-        payload = sample.payload.to_bytes()
+        try:
+            brake = json.loads(sample.payload.to_bytes()).get("to_mode") == "BRAKE"
+        except ValueError:
+            return
         with self.lock:
-            if not self.counting:
-                return
-            obs = self.robots[rid]
-            obs.messages[topic] += 1
-            obs.bytes[topic] += len(payload)
-            if topic == Topic.WHEEL_STATE.value:
-                on = WATCHDOG_ON in payload
-                if on and not obs.watchdog_on:
-                    obs.watchdog += 1
-                obs.watchdog_on = on
-            elif topic == Topic.TRANSITION.value:
-                try:
-                    if json.loads(payload).get("to_mode") == "BRAKE":
-                        obs.brakes += 1
-                except ValueError:
-                    pass
+            if self.counting and brake:
+                self.robots[where[0]].brakes += 1
+
+    def on_sample(self, sample: Any) -> None:
+        where = self._split(sample)
+        if where is None:
+            return
+        size = len(sample.payload)
+        with self.lock:
+            obs = self.traffic[where[0]]
+            obs.messages[where[1]] += 1
+            obs.bytes[where[1]] += size
 
     def start(self) -> None:
         with self.lock:
@@ -146,6 +164,12 @@ class Observer:
         with self.lock:
             self.counting = False
             return dict(self.robots)
+
+    def take_traffic(self) -> dict[str, _RobotObs]:
+        with self.lock:
+            out = dict(self.traffic)
+            self.traffic = defaultdict(_RobotObs)
+            return out
 
 
 def _loadavg() -> float:
@@ -177,6 +201,26 @@ def _count_lines(paths: list[Path], needle: str) -> dict[str, int]:
         except OSError:
             out[p.stem] = 0
     return out
+
+
+def robot_log_counts(paths: list[Path]) -> dict[str, dict[str, int]]:
+    """Per robot id: watchdog trips and resynchronisations in the robot simulators' logs (``robot.log`` of
+    the shared simulator, or ``robot.<id>.log`` each), from the robot named in each line."""
+    out: dict[str, dict[str, int]] = defaultdict(lambda: {"watchdog": 0, "resync": 0})
+    for p in paths:
+        if p.stem != "robot" and not p.stem.startswith("robot."):
+            continue
+        try:
+            lines = p.read_text(errors="replace").splitlines()
+        except OSError:
+            continue
+        for line in lines:
+            if (m := WATCHDOG_RE.search(line)) is not None:
+                out[m.group(1)]["watchdog"] += 1
+            elif (m := RESYNC_RE.search(line)) is not None:
+                for rid in m.group(1).split(","):
+                    out[rid.strip()]["resync"] += 1
+    return dict(out)
 
 
 def loop_timing(record_dir: Path, t0: float, t1: float) -> dict[str, Any]:
@@ -223,6 +267,9 @@ def _robot_of(process: str) -> str | None:
     return process.split(".", 1)[1] if "." in process else None
 
 
+SHARED_SIMULATOR = "robot"  # the process name of the shared simulator (services.launcher.fleet_plan)
+
+
 def egress_factor(topic: str) -> int:
     """Sessions of a fleet stack that subscribe to ``topic`` (each gets its own copy from the router)."""
     try:
@@ -253,6 +300,12 @@ def run_size(spec: FleetSpec, n: int) -> dict[str, Any]:
         for rid in robots
         for name in STACK
     }
+    if spec.shared_simulator:
+        # The shared simulator records each robot into <dir>/<robot id>/, the folders above.
+        record_env[SHARED_SIMULATOR] = {
+            **record_env[f"robot.{robots[0]}"],
+            "GOALREACH_RECORD_DIR": str(out / "record"),
+        }
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     http_port = free_port()
     settings = Settings().with_updates(
@@ -291,6 +344,7 @@ def run_size(spec: FleetSpec, n: int) -> dict[str, Any]:
             log_dir=str(out),
             robots=robots,
             service_env=record_env,
+            shared_simulator=spec.shared_simulator,
         )
         with (
             open_session(settings.bus) as session,
@@ -309,7 +363,7 @@ def run_size(spec: FleetSpec, n: int) -> dict[str, Any]:
                     raise FleetError(f"services did not come up: {missing} (logs in {out})")
                 time.sleep(0.2)
             up_s = time.monotonic() - started
-            sub = session.declare_subscriber("goalreach/**", observer.on_sample)
+            sub = session.declare_subscriber(f"goalreach/*/{Topic.TRANSITION.value}", observer.on_transition)
             body = {
                 "name": f"fleet-{spec.terrain}",
                 "goals": [{"x": x, "y": y} for x, y in seq.goals],
@@ -335,7 +389,7 @@ def run_size(spec: FleetSpec, n: int) -> dict[str, Any]:
             time.sleep(spec.warmup_s)  # the planners' first answers to a new mission, not steady state
             logs = sorted(out.glob("*.log"))
             stale0 = _count_lines(logs, STALE_LINE)
-            resync0 = _count_lines(logs, RESYNC_LINE)
+            robot0 = robot_log_counts(logs)
             procs = {name: p.pid for name, p in group.procs}
             cpu0 = {name: _proc_cpu_s(pid) for name, pid in procs.items()}
             busy0, total0 = _cpu_times()
@@ -352,7 +406,15 @@ def run_size(spec: FleetSpec, n: int) -> dict[str, Any]:
             busy1, total1 = _cpu_times()
             cpu1 = {name: _proc_cpu_s(pid) for name, pid in procs.items()}
             stale1 = _count_lines(logs, STALE_LINE)
-            resync1 = _count_lines(logs, RESYNC_LINE)
+            robot1 = robot_log_counts(logs)
+            traffic_s = 0.0
+            if spec.traffic_s > 0:
+                counter = session.declare_subscriber("goalreach/**", observer.on_sample)
+                t0 = time.monotonic()
+                time.sleep(spec.traffic_s)
+                counter.undeclare()
+                traffic_s = time.monotonic() - t0
+            traffic = observer.take_traffic()
             reached = {}
             for rid, mid in missions.items():
                 try:
@@ -368,18 +430,25 @@ def run_size(spec: FleetSpec, n: int) -> dict[str, Any]:
         group.stop()  # SIGTERM: every recorder writes its timing file on close
     load_after = _loadavg()
     loops = {rid: loop_timing(out / "record" / rid, window0, window1) for rid in robots}
+    zero = {"watchdog": 0, "resync": 0}
+    robot_counts = {
+        rid: {k: robot1.get(rid, zero)[k] - robot0.get(rid, zero)[k] for k in zero} for rid in robots
+    }
     return _summarise(
         n,
         robots,
         seen,
         window_s,
+        traffic=traffic,
+        traffic_s=traffic_s,
         stale={k: stale1.get(k, 0) - v for k, v in stale0.items()},
-        resync={k: resync1.get(k, 0) - v for k, v in resync0.items()},
+        robot_counts=robot_counts,
         cpu={k: (cpu1[k] - cpu0[k]) / window_s for k in cpu0},
         machine_busy=(busy1 - busy0) / max(1, total1 - total0),
         reached=reached,
         loops=loops,
         extra={
+            "shared_simulator": spec.shared_simulator,
             "machine_cpu_busy_before": others_busy,
             "load_before": load_before,
             "load_after": load_after,
@@ -396,8 +465,10 @@ def _summarise(
     seen: dict[str, _RobotObs],
     window_s: float,
     *,
+    traffic: dict[str, _RobotObs],
+    traffic_s: float,
     stale: dict[str, int],
-    resync: dict[str, int],
+    robot_counts: dict[str, dict[str, int]],
     cpu: dict[str, float],
     machine_busy: float,
     reached: dict[str, int],
@@ -412,25 +483,29 @@ def _summarise(
             "late": int(loop.get("late", 0)),
             "skipped": int(loop.get("skipped", 0)),
             "stale": stale.get(f"actuator.{rid}", 0),
-            "watchdog": obs.watchdog,
-            "resync": resync.get(f"robot.{rid}", 0),
+            "watchdog": robot_counts.get(rid, {}).get("watchdog", 0),
+            "resync": robot_counts.get(rid, {}).get("resync", 0),
             "brakes": obs.brakes,
         }
+        heard = traffic.get(rid, _RobotObs())
         per_robot[rid] = {
             **misses,
             "missed": sum(misses.values()),
             **{k: v for k, v in loop.items() if k not in misses},
             "goals_reached": reached.get(rid, -1),
-            "messages_per_s": sum(obs.messages.values()) / window_s,
-            "bytes_per_s": sum(obs.bytes.values()) / window_s,
+            "messages_per_s": sum(heard.messages.values()) / traffic_s if traffic_s > 0 else float("nan"),
+            "bytes_per_s": sum(heard.bytes.values()) / traffic_s if traffic_s > 0 else float("nan"),
         }
-    topics = sorted({t for o in seen.values() for t in o.messages})
+    topics = sorted({t for o in traffic.values() for t in o.messages})
+    span = traffic_s if traffic_s > 0 else float("nan")
     per_topic = {
         t: {
-            "messages_per_s_per_robot": sum(seen[r].messages.get(t, 0) for r in robots if r in seen)
-            / window_s
+            "messages_per_s_per_robot": sum(traffic[r].messages.get(t, 0) for r in robots if r in traffic)
+            / span
             / n,
-            "bytes_per_s_per_robot": sum(seen[r].bytes.get(t, 0) for r in robots if r in seen) / window_s / n,
+            "bytes_per_s_per_robot": sum(traffic[r].bytes.get(t, 0) for r in robots if r in traffic)
+            / span
+            / n,
             "subscribers": egress_factor(t),
         }
         for t in topics
@@ -441,10 +516,14 @@ def _summarise(
     for proc, cores in cpu.items():
         cpu_by_service[proc.split(".", 1)[0]] += cores
     stack_cores = sum(cpu.values())
-    per_robot_cores = sum(c for p, c in cpu.items() if _robot_of(p) is not None) / n
+    # A robot's services; the shared simulator (one process for all) shared out evenly.
+    per_robot_cores = (
+        sum(c for p, c in cpu.items() if _robot_of(p) is not None) + cpu.get(SHARED_SIMULATOR, 0.0)
+    ) / n
     return {
         "robots": n,
         "window_s": window_s,
+        "traffic_s": traffic_s,
         "ok": all(p["missed"] == 0 for p in per_robot.values()),
         "robots_missed": sum(p["missed"] > 0 for p in per_robot.values()),
         "missed_total": sum(p["missed"] for p in per_robot.values()),
@@ -495,6 +574,7 @@ def run_fleet(spec: FleetSpec) -> dict[str, Any]:
         "terrain": spec.terrain,
         "localization": "standin",
         "control_nice": spec.control_nice,
+        "shared_simulator": spec.shared_simulator,
         "largest_ok": max(ok) if ok else 0,
         "runs": runs,
     }
@@ -555,6 +635,7 @@ def table(result: dict[str, Any]) -> str:
             if result.get("control_nice") is not None
             else ""
         )
+        + (", one shared robot simulator" if result.get("shared_simulator") else ", a robot process each")
         + ")"
     )
     return text

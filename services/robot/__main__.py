@@ -14,12 +14,21 @@ from shared.exitcodes import ExitCode
 from shared.runtime import serve
 from shared.settings import TERRAINS, Settings, SettingsError
 
+# The robots one simulator process runs (``goalreach up --robots N --shared-simulator``); read here, not in
+# services.robot.fleet, so the single-robot process never loads that module.
+ENV_ROBOTS = "GOALREACH_SIM_ROBOTS"
+
 
 def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
     parser = parser or service_parser("goalreach service robot", __doc__)
     parser.add_argument("--terrain", choices=TERRAINS, help="overrides GOALREACH_TERRAIN")
     parser.add_argument("--seed", type=int, help="sensor-noise seed; overrides GOALREACH_SEED")
     parser.add_argument("--pose", default="0,0,0", help="initial x,y,theta in m, m, rad")
+    parser.add_argument(
+        "--robots",
+        help="simulate these robots in this one process (comma-separated ids; default: "
+        "GOALREACH_SIM_ROBOTS, else the one robot GOALREACH_ROBOT_ID); robot i gets seed + i",
+    )
     parser.add_argument(
         "--wait-for",
         help="lockstep: services that must be alive before robot time runs (comma-separated; default: "
@@ -47,6 +56,19 @@ def main(argv: list[str] | None = None) -> int:
         return ExitCode.BAD_INPUT
     wait_text = args.wait_for if args.wait_for is not None else settings.robot_wait_for
     wait_for = {s.strip() for s in wait_text.split(",") if s.strip()}
+
+    robots_text = args.robots if args.robots is not None else os.environ.get(ENV_ROBOTS, "")
+    if robots_text.strip():
+        # Several robots in one process (services/robot/fleet.py), loaded only when asked for.
+        from services.robot.fleet import ENV_CONFIGS, parse_configs, parse_robot_ids, serve_fleet
+
+        try:
+            robots = parse_robot_ids(robots_text)
+            configs = parse_configs(os.environ.get(ENV_CONFIGS, ""), robots)
+        except SettingsError as exc:
+            sys.stderr.write(f"goalreach service robot: {exc}\n")
+            return ExitCode.BAD_INPUT
+        return serve_fleet(settings, robots, pose, wait_for, configs)
 
     def build(bus: Bus) -> RobotNode:
         robot = SimRobot(terrain=settings.terrain)

@@ -61,6 +61,11 @@ STAMP_TOL_S = 1e-6
 # A wheel command answering a state older than this is not applied: half the watchdog period, so a
 # controller that falls this far behind is treated like one that stopped answering (decision, README).
 CMD_MAX_AGE_S = 0.1
+# The log line of a watchdog trip and of a real-time loop that dropped its backlog (counted by experiments).
+WATCHDOG_LINE = "command watchdog tripped"
+RESYNC_LINE = "resynchronising"
+# Ticks a real-time loop may fall behind the wall clock before it drops the backlog (0.5 s at 100 Hz).
+RESYNC_TICKS = 50
 
 
 @dataclass
@@ -69,6 +74,7 @@ class RobotNodeStats:
     lockstep_timeouts: int = 0
     commands: int = 0
     commands_rejected: int = 0  # stale, future or off-grid wheel commands, not applied
+    watchdog_trips: int = 0  # rising edges of the command watchdog
     errors: int = 0
     wall_s: float = 0.0
     waits_s: list[float] = field(default_factory=list)
@@ -98,6 +104,7 @@ class RobotNode:
         self._answered = False  # the current tick's answer came while time could not advance
         self._max_ticks: int | None = None
         self._published_at = 0.0
+        self._watchdog_on = False
         self._pub_state = bus.publisher(Topic.WHEEL_STATE)
         self._pub_truth = bus.publisher(Topic.TRUTH)
         self._pub_clock = bus.publisher(Topic.CLOCK)
@@ -132,7 +139,8 @@ class RobotNode:
                 self.bus.stats.reject(Topic.WHEEL_CMD.value, "unanswered")
                 if self.stats.commands_rejected == 1 or self.stats.commands_rejected % 1000 == 0:
                     log.warning(
-                        "wheel command stamped %.3f s at robot time %.3f s not applied (%d so far)",
+                        "%s: wheel command stamped %.3f s at robot time %.3f s not applied (%d so far)",
+                        self.bus.robot_id,
                         msg.stamp_s,
                         self.robot.time_s,
                         self.stats.commands_rejected,
@@ -184,7 +192,8 @@ class RobotNode:
         if fault.wheel is not None:
             self.robot.set_fault(fault.kind.value, fault.wheel, active)
         log.warning(
-            "fault %s %s on wheel %s at %.2f s",
+            "%s: fault %s %s on wheel %s at %.2f s",
+            self.bus.robot_id,
             fault.kind.value,
             "applied" if active else "cleared",
             fault.wheel,
@@ -234,7 +243,7 @@ class RobotNode:
         return self.wait_for <= self.alive.services(self.bus.robot_id)
 
     def _done(self, stop: threading.Event) -> bool:
-        return stop.is_set() or (self._max_ticks is not None and self.stats.ticks >= self._max_ticks)
+        return stop.is_set() or self._ticks_done()
 
     def _advance(self, answered: bool) -> None:
         """One tick: physics, faults, and the next state on the bus (the caller holds the lock)."""
@@ -245,10 +254,21 @@ class RobotNode:
         self._answered = False
         obs = self.robot.tick()
         self.stats.ticks += 1
+        if obs.watchdog_tripped and not self._watchdog_on:
+            self.stats.watchdog_trips += 1
+            # One line per trip (a rising edge), so a run's log counts them (experiment fleet).
+            log.warning(
+                "%s: %s at %.2f s robot time (no wheel command for %.2f s)",
+                self.bus.robot_id,
+                WATCHDOG_LINE,
+                self.robot.time_s,
+                self.robot.params.watchdog_s,
+            )
+        self._watchdog_on = obs.watchdog_tripped
         self._apply_faults()
         self._publish(obs)
         self._published_at = time.monotonic()
-        if self._max_ticks is not None and self.stats.ticks >= self._max_ticks:
+        if self._ticks_done():
             self._advancing = False
             self._lock.notify()
 
@@ -259,9 +279,9 @@ class RobotNode:
             self._max_ticks = max_ticks
             if self.lockstep:
                 self._run_lockstep(stop)
-            else:
-                self._run_realtime(stop)
-            self._advancing = False
+                self._advancing = False
+        if not self.lockstep:
+            run_realtime([self], stop, self.settings.clock.speed)
         self.stats.wall_s = time.monotonic() - started
         if self.lockstep and len(self.stats.waits_s) > 10:
             self._log_waits()
@@ -294,25 +314,23 @@ class RobotNode:
                 continue
             self._lock.wait(min(left, 0.1))
 
-    def _run_realtime(self, stop: threading.Event) -> None:
-        """One tick every ``control_dt / speed`` wall seconds with the latest command."""
-        period_s = self.robot.params.control_dt_s / self.settings.clock.speed
-        next_wall = time.monotonic()
-        obs = self.robot.observe()
-        self._apply_faults()
-        self._publish(obs)
-        while not self._done(stop):
-            next_wall += period_s
-            while (left := next_wall - time.monotonic()) > 0 and not stop.is_set():
-                self._lock.wait(left)
-            if stop.is_set():
-                break
-            if time.monotonic() - next_wall > 50 * period_s:
-                log.warning(
-                    "real-time loop fell %.2f s behind; resynchronising", time.monotonic() - next_wall
-                )
-                next_wall = time.monotonic()
+    def start_realtime(self) -> None:
+        """Publish the first state (tick 0) of a real-time run."""
+        with self._lock:
+            obs = self.robot.observe()
+            self._apply_faults()
+            self._publish(obs)
+
+    def tick_realtime(self) -> bool:
+        """One real-time tick with the latest command; False once this node has run its ``max_ticks``."""
+        with self._lock:
+            if self._ticks_done():
+                return False
             self._advance(answered=True)
+            return not self._ticks_done()
+
+    def _ticks_done(self) -> bool:
+        return self._max_ticks is not None and self.stats.ticks >= self._max_ticks
 
     def _log_waits(self) -> None:
         """Where lockstep wall time goes: the answer wait of camera-frame ticks against the others."""
@@ -338,3 +356,36 @@ class RobotNode:
         while not stop.is_set() and not self._controllers_ready():
             self._lock.wait(0.1)
         log.info("lockstep: running")
+
+
+def run_realtime(nodes: list[RobotNode], stop: threading.Event, speed: float) -> None:
+    """Advance every node one tick every ``control_dt / speed`` wall seconds, from this one thread.
+
+    One robot or many (:mod:`services.robot.fleet`, one process simulating several robots): a single
+    pacing thread ticks them all in turn, so one wake-up per period serves every robot and their wheel
+    states leave together (Zenoh batches puts that meet in a link's queue). Each node still holds its own
+    lock, watchdog, faults and keys: nothing of one robot's tick depends on another's. The loop ends when
+    ``stop`` is set or every node has run its ``max_ticks``.
+    """
+    if not nodes:
+        return
+    period_s = nodes[0].robot.params.control_dt_s / speed
+    next_wall = time.monotonic()
+    for node in nodes:
+        node.start_realtime()
+    live = list(nodes)
+    while live and not stop.is_set():
+        next_wall += period_s
+        left = next_wall - time.monotonic()
+        if left > 0 and stop.wait(left):
+            break
+        behind = time.monotonic() - next_wall
+        if behind > RESYNC_TICKS * period_s:
+            log.warning(
+                "real-time loop fell %.2f s behind; %s (%s)",
+                behind,
+                RESYNC_LINE,
+                ", ".join(n.bus.robot_id for n in live),
+            )
+            next_wall = time.monotonic()
+        live = [node for node in live if node.tick_realtime()]

@@ -345,7 +345,8 @@ def test_dashboard_follows_the_selected_robot(fleet_up) -> None:
 @pytest.mark.integration
 @pytest.mark.slow
 def test_up_secure_robots_runs_each_robot_under_its_own_identities(tmp_path: Path) -> None:
-    """`up --secure DIR --robots 2`: TLS and the ACL of `deploy init --robots r1,r2`; both robots drive."""
+    """`up --secure DIR --robots 2 --shared-simulator`: TLS and the ACL of `deploy init --robots r1,r2`, one
+    simulator process with a session per robot under that robot's identity; both robots drive."""
     if not REAL_STACK:
         pytest.skip("the planner or actuator (or its feedforward maps) is missing")
     from services.deploy.init import init
@@ -363,7 +364,8 @@ def test_up_secure_robots_runs_each_robot_under_its_own_identities(tmp_path: Pat
         "GOALREACH_LOCKSTEP_TIMEOUT_S": "2.0",
     }
     argv = [sys.executable, "-m", "services.cli", "up", "--secure", str(deployment.directory),
-            "--robots", "2", "--lockstep", "--localization", "standin", "--listen", endpoint]  # fmt: skip
+            "--robots", "2", "--shared-simulator", "--lockstep", "--localization", "standin",
+            "--listen", endpoint]  # fmt: skip
     log_path = tmp_path / "up.log"
     with log_path.open("wb") as log, httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=10.0) as c:
         proc = subprocess.Popen(argv, env=env, stdout=log, stderr=log)
@@ -379,12 +381,21 @@ def test_up_secure_robots_runs_each_robot_under_its_own_identities(tmp_path: Pat
 
             wait_until(healthy, 120.0, "both robots over TLS", poll_s=0.3)
             # Each process runs under its own identity: planner.r2 is r2's planner, mission is the fleet's.
-            planners = set()
+            planners, simulators = set(), []
             for kid in children_of(proc.pid):
-                if b"services.planner" in Path(f"/proc/{kid}/cmdline").read_bytes().split(b"\0"):
-                    kv = dict(v.split("=", 1) for v in process_env(kid) if "=" in v)
+                argv_kid = Path(f"/proc/{kid}/cmdline").read_bytes().split(b"\0")
+                kv = dict(v.split("=", 1) for v in process_env(kid) if "=" in v)
+                if b"services.planner" in argv_kid:
                     planners.add((kv["GOALREACH_ROBOT_ID"], kv["GOALREACH_ZENOH_CONFIG"]))
+                elif b"services.robot" in argv_kid:
+                    simulators.append(kv)
             assert planners == {(r, str(deployment.client_config("planner", r))) for r in ("r1", "r2")}
+            # One simulator for both robots, each robot's session under its own robot identity.
+            assert len(simulators) == 1 and simulators[0]["GOALREACH_SIM_ROBOTS"] == "r1,r2"
+            assert "GOALREACH_ZENOH_CONFIG" not in simulators[0]
+            assert simulators[0]["GOALREACH_SIM_ZENOH_CONFIGS"] == ",".join(
+                f"{r}={deployment.client_config('robot', r)}" for r in ("r1", "r2")
+            )
             r = c.post("/api/v1/robots/r2/missions", json={"goals": [{"x": 2.0, "y": 0.0}]}, headers=AUTH)
             assert r.status_code == 201, r.text
             done = wait_until(
