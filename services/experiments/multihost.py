@@ -80,6 +80,7 @@ from services.deploy.init import Deployment, init, read_config
 from services.experiments import netns
 from services.experiments.chaos import (
     STOPPED_V_MPS,
+    STOPPED_W_RADPS,
     Api,
     Observer,
     StopFigures,
@@ -92,6 +93,7 @@ from services.experiments.netns import Star
 from services.experiments.sequences import FIELD
 from services.experiments.timing import read_timing
 from services.launcher import LaunchError, ProcessGroup, wait_port
+from services.robot.dynamics import TURN_OMEGA_EPS_RADPS
 from services.robot.model import TERRAIN_PARAMS, RobotParams, wheel_drives
 from shared.bus import Bus, Received, read_record, zenoh_config
 from shared.keys import Topic
@@ -752,6 +754,20 @@ def watchdog_bound_s() -> float:
     return robot.watchdog_s + 2.0 * robot.control_dt_s
 
 
+def _flow_end_s(rim_mps: list[float]) -> float:
+    """Robot s from the drives' neutral (u = 0) to the last pump flow, at most (:func:`stop_bound_s`)."""
+    robot = RobotParams()
+    drives = wheel_drives(robot)
+    noise = 3.0 * robot.sensors.wheel_speed_noise_mps
+    flow_end = 0.0
+    for i, rim in enumerate(rim_mps):
+        db, n = float(drives.deadband[i]), float(drives.metering_exponent[i])
+        v_top = float(drives.q_max_m3ps[i]) * robot.body.wheel_radius_m / robot.drive.k_m_m3_per_rad
+        x0 = db + (1.0 - db) * min(1.0, (abs(rim) + noise) / v_top) ** (1.0 / n)
+        flow_end = max(flow_end, float(drives.lag_s[i]) * math.log(x0 / db))
+    return flow_end
+
+
 def stop_bound_s(rim_mps: list[float], v_mps: float, terrain: str) -> float:
     """Robot s from the watchdog's trip to the speed under 1 cm/s, at most, for the drives' rim speeds
     ``rim_mps`` (the last wheel state before the trip) and the body speed ``v_mps`` (the largest up to it).
@@ -766,16 +782,25 @@ def stop_bound_s(rim_mps: list[float], v_mps: float, terrain: str) -> float:
     truth is sampled at 20 Hz."""
     robot = RobotParams()
     ground = TERRAIN_PARAMS[terrain]
-    drives = wheel_drives(robot)
-    noise = 3.0 * robot.sensors.wheel_speed_noise_mps
-    flow_end = 0.0
-    for i, rim in enumerate(rim_mps):
-        db, n = float(drives.deadband[i]), float(drives.metering_exponent[i])
-        v_top = float(drives.q_max_m3ps[i]) * robot.body.wheel_radius_m / robot.drive.k_m_m3_per_rad
-        x0 = db + (1.0 - db) * min(1.0, (abs(rim) + noise) / v_top) ** (1.0 / n)
-        flow_end = max(flow_end, float(drives.lag_s[i]) * math.log(x0 / db))
     decel = ground.traction_peak * G_MPS2 * math.tanh(STOPPED_V_MPS / ground.slip_speed_mps)
-    return flow_end + max(0.0, abs(v_mps) - STOPPED_V_MPS) / decel + robot.frame_period_s
+    return _flow_end_s(rim_mps) + max(0.0, abs(v_mps) - STOPPED_V_MPS) / decel + robot.frame_period_s
+
+
+def yaw_stop_bound_s(rim_mps: list[float], omega_radps: float, terrain: str) -> float:
+    """Robot s from the watchdog's trip to the yaw rate under 0.01 rad/s, at most, for the rim speeds
+    ``rim_mps`` at the trip and the yaw rate ``omega_radps`` (the largest up to it).
+
+    After the last pump flow (:func:`stop_bound_s`) nothing drives a turn, and the body's yaw decelerates by
+    at least the skid-steer turning resistance alone, mu_lat m g L / 2 tanh(omega / omega_eps) / I_z
+    (services/robot/dynamics.py), taken at the threshold 0.01 rad/s where it is smallest. The braked
+    wheels' traction also opposes the turn, but while the body still slides forward their slip saturates
+    and that moment can vanish, so it is not counted. Plus one frame period (20 Hz truth)."""
+    robot = RobotParams()
+    ground = TERRAIN_PARAMS[terrain]
+    body = robot.body
+    turn_nm = ground.lateral_friction * body.mass_kg * G_MPS2 * body.wheelbase_m / 2.0
+    alpha = turn_nm * math.tanh(STOPPED_W_RADPS / TURN_OMEGA_EPS_RADPS) / body.yaw_inertia_kgm2
+    return _flow_end_s(rim_mps) + max(0.0, abs(omega_radps) - STOPPED_W_RADPS) / alpha + robot.frame_period_s
 
 
 _FORGOT = re.compile(r"the robot's watchdog stopped the drives at ([0-9.]+) s")
@@ -909,7 +934,7 @@ def run_partition_robot(star: Star, dep: Deployment, spec: MultihostSpec) -> Rob
         stop = stop_figures(truth, t0, [], tripped)
         for f in fields(StopFigures):
             setattr(res, f.name, getattr(stop, f.name))
-        res.stop_bound_s = math.nan  # no yaw bound here
+        res.stop_bound_s = math.nan  # set below from the trip: watchdog + the slower of speed and yaw
         if tripped:
             t_trip = tripped[0]
             res.watchdog_after_s = t_trip - t0
@@ -917,11 +942,17 @@ def run_partition_robot(star: Star, dep: Deployment, spec: MultihostSpec) -> Rob
             held = [w for w in states if t_trip <= w.stamp_s < t_heal]
             res.watchdog_held = bool(held) and all(w.watchdog_tripped for w in held)
             before = [w for w in states if w.stamp_s < t_trip]
-            v_up_to = [abs(m.v_mps) for m in truth if t0 - 0.1 <= m.stamp_s <= t_trip + 0.05]
-            if before and v_up_to:
-                res.rim_at_trip_mps = [round(v, 4) for v in before[-1].wheel_speed_mps]
+            up_to = [m for m in truth if t0 - 0.1 <= m.stamp_s <= t_trip + 0.05]
+            if before and up_to:
+                rim = list(before[-1].wheel_speed_mps)
+                res.rim_at_trip_mps = [round(v, 4) for v in rim]
                 res.v_stop_bound_s = res.watchdog_bound_s + stop_bound_s(
-                    list(before[-1].wheel_speed_mps), max(v_up_to), spec.terrain
+                    rim, max(abs(m.v_mps) for m in up_to), spec.terrain
+                )
+                res.stop_bound_s = max(
+                    res.v_stop_bound_s,
+                    res.watchdog_bound_s
+                    + yaw_stop_bound_s(rim, max(abs(m.omega_radps) for m in up_to), spec.terrain),
                 )
             if math.isfinite(res.rest_after_s):
                 still = [m for m in truth if t0 + res.rest_after_s <= m.stamp_s < t_heal]
@@ -1375,7 +1406,11 @@ def tables(result: dict[str, Any]) -> str:
                 f"{_n(pr['v_stopped_after_s'], '.2f')} [{_n(pr['v_stop_bound_s'], '.2f')}]",
             ],
             ["rim speeds at the trip (m/s)", ", ".join(_n(v) for v in pr["rim_at_trip_mps"]) or "-"],
-            ["speed below 1 cm/s and yaw rate below 0.01 rad/s after (s)", _n(pr["stopped_after_s"], ".2f")],
+            [
+                "speed below 1 cm/s and yaw rate below 0.01 rad/s after (s) [bound: the slower of speed and "
+                "yaw, the yaw by the turning resistance alone]",
+                f"{_n(pr['stopped_after_s'], '.2f')} [{_n(pr.get('stop_bound_s', math.nan), '.2f')}]",
+            ],
             ["at rest (1 s below 5 mm/s, 2 mrad/s) from (s)", _n(pr["rest_after_s"], ".2f")],
             ["path after the cut (m)", _n(pr["distance_m"])],
             [

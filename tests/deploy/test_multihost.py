@@ -104,6 +104,8 @@ def test_robot_computer_partition_stops_by_the_robots_watchdog_latches_and_resum
     # Robot and actuator cannot reach each other: the robot's own watchdog stops the drives, on time.
     assert p["watchdog_after_s"] is not None and p["watchdog_after_s"] <= p["watchdog_bound_s"], p
     assert p["v_stopped_after_s"] is not None and p["v_stopped_after_s"] <= p["v_stop_bound_s"], p
+    # Speed and yaw rate both settle within the physics' bound (tests/experiments/test_stop_bounds.py).
+    assert p["stopped_after_s"] is not None and p["stopped_after_s"] <= p["stop_bound_s"], p
     assert p["watchdog_held"], f"the watchdog let go before the heal: {p}"
     assert p["max_v_partitioned_mps"] is not None and p["max_v_partitioned_mps"] < 0.01, p  # from rest on
     assert p["latched_after_heal"], f"the supervisor was not latched after the heal: {p}"
