@@ -364,6 +364,9 @@ function renderMissions() {
   }
 }
 
+// The safe site's parking heading in the goals table, in degrees as the editor takes it.
+const headingNote = (rad) => (Number.isFinite(rad) ? ` facing ${+((rad * 180) / Math.PI).toFixed(1)}\u00b0` : "");
+
 function renderGoals() {
   const body = $("mission-goals").querySelector("tbody");
   body.replaceChildren();
@@ -375,7 +378,7 @@ function renderGoals() {
     const tr = document.createElement("tr");
     tr.append(
       cell(g.index === -1 ? "safe site" : `${g.index}`),
-      cell(`(${+g.x.toFixed(3)}, ${+g.y.toFixed(3)})`),
+      cell(`(${+g.x.toFixed(3)}, ${+g.y.toFixed(3)})${headingNote(g.heading_rad)}`),
       cell(g.state, "state", g.state),
       cell(pt(g.final)),
       cell(fmt(g.error_m, 4)),

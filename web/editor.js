@@ -2,7 +2,8 @@
 //
 // Click on the map (with "click adds a goal" on) to add a goal, drag a goal or the safe site to move it,
 // right-click a goal or press Delete on it to remove it. The table edits the same draft: each goal's x, y and
-// its own failure policy; the mission's tolerance, failure policy, planner, name and an optional fault.
+// its own failure policy; the mission's tolerance, failure policy, planner, name and an optional fault; the
+// safe site's x, y and optional parking heading (typed in degrees, sent as heading_rad in radians).
 // The draft is checked against the limits of the service's own schema (GET /openapi.json, MissionCreate)
 // before it can be submitted, so the page refuses what the API would answer with a 422.
 
@@ -15,13 +16,30 @@ const ROUND_M = 0.01;
 const FALLBACK_LIMITS = {
   minGoals: 1, maxGoals: 1000, coordMin: -1e4, coordMax: 1e4, tolMin: 0, tolMax: 5, tolDefault: 0.1,
   nameMax: 64, maxFaults: 16, policies: ["safe_return", "hold"], planners: ["paper", "governed", "baseline"],
-  missionAreaM: null,
+  missionAreaM: null, headingMin: -2 * Math.PI, headingMax: 2 * Math.PI,
 };
 // GOALREACH_MISSION_AREA_M's default: outside it a service with default settings answers 422.
 const DEFAULT_MISSION_AREA_M = 1000;
 
 const round = (v) => Math.round(v / ROUND_M) * ROUND_M;
 const num = (v) => Number(Number(v).toFixed(2));
+// Degrees to radians with the factor of Python's math.radians, so "90" is sent as math.radians(90) exactly.
+const RAD_PER_DEG = Math.PI / 180;
+// A plain decimal number of degrees, optionally followed by a degree sign: "90", "-135.5", "45" and a sign.
+const DEGREES = /^[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?\s*\u00b0?$/;
+
+// The safe site's heading field: empty is no heading (null), a number of degrees is radians, anything
+// else NaN (an error of the draft, never sent).
+export function parseHeading(text) {
+  const t = String(text).trim();
+  if (t === "") return null;
+  return DEGREES.test(t) ? Number(t.replace("\u00b0", "")) * RAD_PER_DEG : NaN;
+}
+
+// Radians as the degrees an operator reads and types back (at most 4 decimals).
+export function headingText(rad) {
+  return rad === null || rad === undefined ? "" : `${Number((rad / RAD_PER_DEG).toFixed(4))}`;
+}
 
 function resolve(doc, schema) {
   if (!schema) return {};
@@ -37,6 +55,7 @@ export async function loadLimits() {
     const doc = await (await fetch("/openapi.json")).json();
     const mc = doc.components.schemas.MissionCreate.properties;
     const goal = resolve(doc, mc.goals.items).properties;
+    const heading = resolve(doc, (resolve(doc, mc.safe_site).properties || {}).heading_rad);
     Object.assign(limits, {
       minGoals: mc.goals.minItems ?? limits.minGoals,
       maxGoals: mc.goals.maxItems ?? limits.maxGoals,
@@ -49,6 +68,8 @@ export async function loadLimits() {
       maxFaults: mc.faults.maxItems ?? limits.maxFaults,
       policies: resolve(doc, mc.on_failure).enum || limits.policies,
       planners: resolve(doc, mc.planner).enum || limits.planners,
+      headingMin: heading.minimum ?? limits.headingMin,
+      headingMax: heading.maximum ?? limits.headingMax,
     });
   } catch (err) {
     console.warn("openapi.json unreadable, the editor uses its own limits", err);
@@ -91,6 +112,14 @@ export function checkDraft(d, limits, { faultBody = null } = {}) {
     }
   });
   place("safe site", d.safe_site);
+  const heading = d.safe_site.heading_rad;
+  if (heading !== null && heading !== undefined) {
+    const range = `${headingText(limits.headingMin)}..${headingText(limits.headingMax)}\u00b0`;
+    if (!Number.isFinite(heading)) err(`safe site heading: not a number of degrees (${range}, or empty for no turn)`);
+    else if (heading < limits.headingMin || heading > limits.headingMax) {
+      err(`safe site heading: ${headingText(heading)}\u00b0 is outside ${range} (empty: no turn)`);
+    }
+  }
   const tol = d.goal_tol_m;
   if (!Number.isFinite(tol) || tol <= limits.tolMin || tol > limits.tolMax) {
     err(`tolerance must be above ${limits.tolMin} m and at most ${limits.tolMax} m (${Number.isFinite(tol) ? tol : "empty"})`);
@@ -122,7 +151,10 @@ export class MissionEditor {
     this.faultBody = faultBody;
     this.onSubmitted = onSubmitted;
     this.goals = [];
-    this.safe = { x: 0, y: 0 };
+    // heading_rad: null (no turn), radians, or NaN while the field holds no number.
+    this.safe = { x: 0, y: 0, heading_rad: null };
+    // The heading of a loaded mission, kept to the bit while its field still shows the same text.
+    this.loadedHeading = null;
     this.selected = null;
     this.layer = L.layerGroup().addTo(map.leaflet);
     this.path = L.polyline([], { className: "draft-path", interactive: false }).addTo(this.layer);
@@ -132,7 +164,7 @@ export class MissionEditor {
       draggable: true,
       keyboard: true,
       title: "safe site: drag to move",
-      icon: L.divIcon({ className: "draft-safe", html: "S", iconSize: [20, 20] }),
+      icon: L.divIcon({ className: "draft-safe", html: 'S<span class="draft-safe-heading" hidden></span>', iconSize: [20, 20] }),
       zIndexOffset: -100,
     }).addTo(this.layer);
     this.safeMarker.on("drag", (e) => this._moveSafe(e.target.getLatLng(), false));
@@ -161,6 +193,14 @@ export class MissionEditor {
       $(`safe-${axis}`).addEventListener("change", (ev) => {
         this.safe[axis] = ev.target.value === "" ? NaN : Number(ev.target.value);
         this.render();
+      });
+    }
+    for (const ev of ["input", "change"]) {
+      $("safe-heading").addEventListener(ev, (e) => {
+        const text = e.target.value.trim();
+        const kept = this.loadedHeading;
+        this.safe.heading_rad = kept && kept.text === text ? kept.rad : parseHeading(text);
+        this._redraw();
       });
     }
     $("edit-mode").addEventListener("change", () => this._syncMode());
@@ -198,7 +238,12 @@ export class MissionEditor {
   // Start from a mission's goals (the selected one in the missions table, or a paper sequence).
   load({ goals, safe_site: safe, goal_tol_m: tol, on_failure: policy, planner, name }) {
     this.goals = goals.map((g) => ({ x: g.x, y: g.y, on_failure: g.on_failure || null, goal_tol_m: g.goal_tol_m ?? null }));
-    if (safe) this.safe = { x: safe.x, y: safe.y };
+    if (safe) {
+      const rad = safe.heading_rad ?? null;
+      this.safe = { x: safe.x, y: safe.y, heading_rad: rad };
+      this.loadedHeading = { text: headingText(rad), rad };
+      $("safe-heading").value = this.loadedHeading.text;
+    }
     if (tol) $("goal-tol").value = tol;
     if (policy) $("on-failure").value = policy;
     $("planner").value = planner || "";
@@ -230,10 +275,11 @@ export class MissionEditor {
         if (g.goal_tol_m !== null && g.goal_tol_m !== undefined) out.goal_tol_m = g.goal_tol_m;
         return out;
       }),
-      safe_site: d.safe_site,
+      safe_site: { x: d.safe_site.x, y: d.safe_site.y },
       goal_tol_m: d.goal_tol_m,
       on_failure: d.on_failure,
     };
+    if (d.safe_site.heading_rad !== null) body.safe_site.heading_rad = d.safe_site.heading_rad;
     if (d.planner) body.planner = d.planner;
     if (d.name) body.name = d.name;
     if ($("draft-with-fault").checked) body.faults = [this.faultBody()];
@@ -272,7 +318,7 @@ export class MissionEditor {
   }
 
   _moveSafe(latlng, done) {
-    this.safe = { x: num(round(latlng.lng)), y: num(round(latlng.lat)) };
+    this.safe = { ...this.safe, x: num(round(latlng.lng)), y: num(round(latlng.lat)) };
     if (done) this.render();
     else this._redraw();
   }
@@ -397,9 +443,19 @@ export class MissionEditor {
       if (document.activeElement !== x) x.value = Number.isFinite(g.x) ? g.x : "";
       if (document.activeElement !== y) y.value = Number.isFinite(g.y) ? g.y : "";
     });
-    // The draft's safe site is shown while editing or once the draft has goals.
+    // The draft's safe site is shown while editing or once the draft has goals; an arrow from it points
+    // along its parking heading (CSS turns clockwise, the world's angles counter-clockwise).
     const el = this.safeMarker.getElement();
     if (el) el.hidden = !($("edit-mode").checked || this.goals.length);
+    const heading = this.safe.heading_rad;
+    const arrow = el && el.querySelector(".draft-safe-heading");
+    if (arrow) {
+      arrow.hidden = !Number.isFinite(heading);
+      if (Number.isFinite(heading)) arrow.style.transform = `rotate(${-Number((heading / RAD_PER_DEG).toFixed(3))}deg)`;
+    }
+    $("safe-heading-rad").textContent = heading === null ? "no turn" : Number.isFinite(heading) ? `= ${heading.toFixed(4)} rad` : "";
+    const badHeading = heading !== null && !(heading >= this.limits.headingMin && heading <= this.limits.headingMax);
+    $("safe-heading").setAttribute("aria-invalid", badHeading ? "true" : "false");
     const problems = this.problems();
     $("draft-problems").replaceChildren(...problems.map((p) => h("li", { "data-level": p.level }, p.text)));
     const blocked = problems.some((p) => p.level === "error");

@@ -3,9 +3,10 @@
 //
 // What the robot does is drawn into one SVG of Leaflet's overlay pane (the "world" layer below) in world
 // coordinates under a single transform, so the trail of thousands of points is never re-projected and the
-// elements keep plain ids a reader (or a test) can find: #trail, #goals > circle, #safety-circle, #safe-site,
-// #robot. Leaflet moves and zooms that SVG like its own vector layers. The mission editor's draggable goals
-// are Leaflet markers on top (editor.js).
+// elements keep plain ids a reader (or a test) can find: #trail, #goals > circle, #safety-circle, #safe-site
+// (with #safe-site-heading, the arrow of its parking heading, when it has one), #robot. Leaflet moves and
+// zooms that SVG like its own vector layers. The mission editor's draggable goals are Leaflet markers on top
+// (editor.js).
 
 const L = window.L;
 const SVG_NS = "http://www.w3.org/2000/svg";
@@ -13,6 +14,7 @@ const SVG_NS = "http://www.w3.org/2000/svg";
 const GOAL_R_PX = 7;
 const ROBOT_MIN_PX = 22;
 const ROBOT_LENGTH_M = 2.5;
+const HEADING_ARROW_PX = 26;
 const GRID_MIN_PX = 60;
 const GRID_STEPS_M = [0.1, 0.2, 0.5, 1, 2, 5, 10, 20, 50, 100, 200, 500, 1000, 2000, 5000];
 // What the first view shows before anything is known (x -10..10 m, y -2..20 m, the paper's field).
@@ -156,6 +158,12 @@ export class MissionMap {
     }
     const text = this.site.querySelector("text");
     if (text) text.setAttribute("transform", `translate(${text.dataset.x} ${text.dataset.y}) scale(${1 / s} ${-1 / s})`);
+    const arrow = this.site.querySelector("#safe-site-heading");
+    if (arrow) {
+      // Past the site's square (at least 0.5 m each side of it) whatever the zoom.
+      const deg = (Number(arrow.dataset.heading) * 180) / Math.PI;
+      arrow.setAttribute("transform", `translate(${arrow.dataset.x} ${arrow.dataset.y}) rotate(${deg}) scale(${Math.max(HEADING_ARROW_PX / s, 1.2)})`);
+    }
     this._placeRobot();
   }
 
@@ -239,6 +247,15 @@ export class MissionMap {
         svg("rect", { "data-x": safeSite.x, "data-y": safeSite.y }),
         svg("text", { "data-x": safeSite.x, "data-y": safeSite.y, dx: 10, dy: 14 }, "safe site"),
       );
+      // The parking heading (rad, counter-clockwise from +x), an arrow of unit length scaled to pixels.
+      if (Number.isFinite(safeSite.heading_rad)) {
+        const arrow = svg("polygon", {
+          id: "safe-site-heading", class: "safe-site-heading", points: "0,-0.06 0.7,-0.06 0.7,-0.2 1,0 0.7,0.2 0.7,0.06 0,0.06",
+          "data-x": safeSite.x, "data-y": safeSite.y, "data-heading": safeSite.heading_rad,
+        });
+        arrow.appendChild(svg("title", {}, `parking heading ${Number(((safeSite.heading_rad * 180) / Math.PI).toFixed(1))} deg`));
+        this.site.append(arrow);
+      }
     }
     this._sizeMarkers();
   }

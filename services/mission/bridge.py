@@ -42,7 +42,6 @@ interleave halfway. A new mission is committed to SQLite before it is published:
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import math
 import sqlite3
@@ -52,6 +51,7 @@ import uuid
 from collections import deque
 from collections.abc import Callable, Iterator, Sequence
 from datetime import UTC, datetime
+from typing import Any
 
 from services.mission import errors
 from services.mission.core import (
@@ -611,21 +611,22 @@ class Bridge:
 
     def _sample_row(self, mission_id: str, t_s: float) -> SampleRow:
         """The latest value of every stream, as known at robot time ``t_s``."""
-        row = SampleRow(mission_id, t_s)
+        # The fields are gathered first and the row built once: a dataclasses.replace per stream cost
+        # more than the rest of the sample (10 per robot second).
+        known: dict[str, Any] = {}
         pose = self._known(Topic.POSE, t_s)
         if isinstance(pose, Pose) and pose.valid:
-            row = dataclasses.replace(row, x=pose.x_m, y=pose.y_m, theta=pose.theta_rad)
+            known.update(x=pose.x_m, y=pose.y_m, theta=pose.theta_rad)
         ref = self._known(Topic.REFERENCE, t_s)
         if isinstance(ref, Reference):
-            row = dataclasses.replace(row, v_ref=ref.v_mps, omega_ref=ref.omega_radps)
+            known.update(v_ref=ref.v_mps, omega_ref=ref.omega_radps)
         cmd = self._known(Topic.COMMAND, t_s)
         if isinstance(cmd, Command):
-            row = dataclasses.replace(row, v_cmd=cmd.v_mps, omega_cmd=cmd.omega_radps)
+            known.update(v_cmd=cmd.v_mps, omega_cmd=cmd.omega_radps)
         tel = self._known(Topic.TELEMETRY, t_s)
         if isinstance(tel, Telemetry):
             w, u = tel.wheel_speed_mps, tel.u  # four each (the model says so)
-            row = dataclasses.replace(
-                row,
+            known.update(
                 v_meas=tel.v_meas_mps,
                 omega_meas=tel.omega_meas_radps,
                 wheel_speed_mps=(w[0], w[1], w[2], w[3]),
@@ -633,10 +634,10 @@ class Bridge:
             )
         sup = self._known(Topic.SUPERVISOR, t_s)
         if isinstance(sup, SupervisorState):
-            row = dataclasses.replace(row, mode=sup.mode.value, rho=sup.rho, E=sup.E_m, O=sup.O_m)
+            known.update(mode=sup.mode.value, rho=sup.rho, E=sup.E_m, O=sup.O_m)
             if sup.mission_id:
-                row = dataclasses.replace(row, circle_x=sup.circle_x_m, circle_y=sup.circle_y_m)
-        return row
+                known.update(circle_x=sup.circle_x_m, circle_y=sup.circle_y_m)
+        return SampleRow(mission_id, t_s, **known)
 
     def _flush_samples(self) -> None:
         """Commit the waiting samples (caller holds the lock); a failed commit is logged, never raised."""

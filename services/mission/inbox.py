@@ -11,6 +11,16 @@ one FIFO keeps the arrival order the mission state machine relies on, and refuse
 
 Every refusal is counted per topic (``GET /api/v1/health``: ``inbox_dropped_<topic>``) and logged at most
 once per :data:`LOG_EVERY_S` with the totals, so a flood cannot flood the log as well.
+
+Wake-ups: a message wakes the worker only when it completes something: an event, or a supervisor state
+(the supervisor publishes it once the frame's pose, reference and command are there, so it closes the
+frame). Pose, reference, command and telemetry are queued silently and handled with the next batch
+(:meth:`BoundedInbox.drain`), at the latest when the worker's wait ends. Each robot sends five streams at
+20 Hz; waking the worker for each message cost a thread switch and a handover of the interpreter lock per
+message (about 30 us of CPU here, three times what handling the message costs). Waking once per frame
+instead leaves the order as it was: the worker still handles every message in arrival order. A backlog of
+half the stream limit wakes it as well, so that waiting for a batch never brings a small inbox
+(``GOALREACH_INBOX_MAX`` near its minimum) close to refusing a stream message.
 """
 
 from __future__ import annotations
@@ -27,6 +37,7 @@ from shared.keys import Topic
 log = logging.getLogger(__name__)
 
 EVENT_TOPICS = frozenset({Topic.TRANSITION, Topic.GOAL_EVENT, Topic.FAULT_EVENT})
+WAKE_TOPICS = EVENT_TOPICS | {Topic.SUPERVISOR}  # the messages that wake the worker (module docstring)
 LOG_EVERY_S = 5.0
 
 
@@ -36,6 +47,7 @@ class BoundedInbox:
     def __init__(self, max_items: int, clock: Callable[[], float] = time.monotonic) -> None:
         self.max_items = max_items
         self.max_streams = max(1, max_items // 4)
+        self.wake_at = max(1, self.max_streams // 2)  # a backlog that wakes the worker (module docstring)
         self._items: deque[Received] = deque()
         self._ready = threading.Condition(threading.Lock())
         self._clock = clock
@@ -57,22 +69,24 @@ class BoundedInbox:
                 totals = dict(self.dropped)
             else:
                 self._items.append(item)
-                self.high_water = max(self.high_water, n + 1)
-                self._ready.notify()
+                if n >= self.high_water:
+                    self.high_water = n + 1
+                if item.topic in WAKE_TOPICS or n + 1 >= self.wake_at:
+                    self._ready.notify()
                 return
         # Logged outside the lock: a slow log handler must not stall the other Zenoh callbacks.
         log.warning("mission bridge inbox full (%d waiting): dropped so far %s", n, totals)
 
-    def get(self, timeout_s: float) -> Received | None:
-        """The oldest item, waiting up to ``timeout_s``; None when nothing came."""
-        deadline = time.monotonic() + timeout_s
+    def drain(self, timeout_s: float) -> list[Received]:
+        """Everything waiting, oldest first, once a message of :data:`WAKE_TOPICS` or a backlog of
+        ``wake_at`` is there, or ``timeout_s`` has passed (then possibly nothing)."""
         with self._ready:
-            while not self._items:
-                left = deadline - time.monotonic()
-                if left <= 0.0:
-                    return None
-                self._ready.wait(left)
-            return self._items.popleft()
+            waiting = self._items
+            if len(waiting) < self.wake_at and not any(item.topic in WAKE_TOPICS for item in waiting):
+                self._ready.wait(timeout_s)
+            items = list(self._items)
+            self._items.clear()
+            return items
 
     def counters(self) -> dict[str, int]:
         with self._ready:

@@ -3,7 +3,8 @@ trail, the camera preview and liveliness; read-only for everyone but its own wor
 
 :class:`BusView` owns the Zenoh side. Callbacks only push into a
 :class:`~services.mission.inbox.BoundedInbox` (bounded, with per-topic drop counters); one worker thread
-drains it and hands each message, under the service's one lock, to the use cases
+drains it a batch at a time (each event or supervisor state wakes it, streams wait for the next batch, at
+most :data:`WAIT_S`) and hands each message, under the service's one lock, to the use cases
 (:class:`services.mission.bridge.Bridge`, which follows the missions and persists them) before recording it
 as the stream's latest value here; every 0.1 wall s it also calls their periodic work. The queries below
 (latest values, robot time, the supervisor's state and circle, stream ages) are what the routes and the
@@ -53,6 +54,9 @@ FOLLOWED = (
 STATE_FRESH_S = 2.0  # wall s a supervisor state counts as current
 TRAIL_MIN_STEP_M = 0.02
 TICK_S = 0.1  # wall s between two calls of the use cases' periodic work
+# Wall s the worker waits for a message that wakes it (services/mission/inbox.py); what came meanwhile waits
+# this long at most: one frame period of the streams (20 Hz), while the supervisor's states wake it sooner.
+WAIT_S = 0.05
 # A 320 x 240 grey PNG of the rendered field is 40-80 KB; anything much larger is not a preview.
 MAX_PREVIEW_BYTES = 256 * 1024
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -127,15 +131,15 @@ class BusView:
     def _run(self, handle: Callable[[Received], None], tick: Callable[[], None]) -> None:
         next_tick = self.clock()
         while not self._stop.is_set():
-            item = self._inbox.get(0.05)
-            if item is not None:
+            for item in self._inbox.drain(WAIT_S):
                 try:
                     handle(item)
                 except Exception:
                     # One bad message must not end the worker; the service keeps following the bus.
                     log.exception("failed to handle %s from %s", item.topic.value, item.robot_id)
-            if self.clock() >= next_tick:
-                next_tick = self.clock() + TICK_S
+            now = self.clock()
+            if now >= next_tick:
+                next_tick = now + TICK_S
                 tick()
 
     def _on_preview(self, robot_id: str, png: bytes) -> None:

@@ -145,8 +145,6 @@ def test_inbox_drops_streams_first_and_counts_every_drop() -> None:
     assert len(inbox) == 16, "events still fit after a stream flood"
     counters = inbox.counters()
     assert counters["dropped_pose"] == 96 and counters["dropped_transition"] == 8, counters
-    assert inbox.get(0.0) is pose
-    t0 = time.monotonic()
-    while inbox.get(0.0) is not None and time.monotonic() - t0 < 1.0:
-        pass
-    assert inbox.get(0.01) is None
+    items = inbox.drain(0.0)
+    assert items[0] is pose and len(items) == 16, "a drain takes everything, oldest first"
+    assert inbox.drain(0.01) == []
