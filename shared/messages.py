@@ -162,7 +162,9 @@ class WheelCmd(Message):
 
     @model_validator(mode="after")
     def _check_range(self) -> WheelCmd:
-        if any(abs(x) > 1.0 for x in self.u):
+        # Finite by now (allow_inf_nan), so the extremes decide; a generator over abs() cost a microsecond
+        # or two on every wheel command, at 100 Hz on both ends.
+        if max(self.u) > 1.0 or min(self.u) < -1.0:
             raise ValueError("drive commands must lie in [-1, 1]")
         return self
 
@@ -553,14 +555,23 @@ M = TypeVar("M", bound=Message)
 
 
 def encode(msg: Message) -> bytes:
-    """Serialize a message for the bus."""
-    return msg.model_dump_json().encode()
+    """Serialize a message for the bus: the bytes of ``msg.model_dump_json()``.
+
+    The model's serializer is called directly: ``model_dump_json`` is the same call behind a keyword layer
+    and returns a str that would be encoded again, half a microsecond per message on every put.
+    """
+    return msg.__pydantic_serializer__.to_json(msg)
 
 
 def decode(model: type[M], payload: bytes) -> M:
-    """Parse and validate a payload; raise :class:`MessageError` saying what was wrong."""
+    """Parse and validate a payload; raise :class:`MessageError` saying what was wrong.
+
+    Full validation, the model's validator called directly (``model_validate_json`` with its defaults is
+    the same call behind a keyword layer).
+    """
     try:
-        return model.model_validate_json(payload)
+        msg: M = model.__pydantic_validator__.validate_json(payload)
+        return msg
     except ValidationError as exc:
         first = exc.errors()[0]
         where = ".".join(str(p) for p in first.get("loc", ())) or "<root>"

@@ -23,7 +23,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import numpy as np
 import numpy.typing as npt
@@ -54,6 +54,19 @@ class ActuatorOutput:
     u_ff: Array
     u_fb: Array
     chi_hat: Array
+    barrier_saturated: bool
+
+
+class ActuatorTick(NamedTuple):
+    """:class:`ActuatorOutput` as plain floats, what :meth:`ActuatorCore.tick` returns: the node puts them
+    in a message as they are."""
+
+    u: list[float]
+    v_d: list[float]
+    e: list[float]
+    u_ff: list[float]
+    u_fb: list[float]
+    chi_hat: list[float]
     barrier_saturated: bool
 
 
@@ -91,9 +104,12 @@ class ActuatorCore:
         self.rac.reset()
         self.v_d = np.zeros(N_WHEELS)
         self.u_ff = self._feedforward(self.v_d)
+        # The same as floats, for tick (the law runs on plain floats: see Rac).
+        self._v_d = self.v_d.tolist()
+        self._u_ff = self.u_ff.tolist()
         self.E_m: float | None = None
         self.O_m: float | None = None
-        self.v_filt: Array | None = None
+        self.v_filt: list[float] | None = None
         self._command: tuple[float, float] | None = None
         # u_FF by exact (v, omega): the planner's references move on a lattice (accelerations from a grid
         # times dt), so about two thirds of the changed commands of a field run were seen before
@@ -129,6 +145,8 @@ class ActuatorCore:
                 self._ff_cache[key] = cached
                 self.ff_evaluations += 1
             self.u_ff = cached
+            self._v_d = self.v_d.tolist()
+            self._u_ff = cached.tolist()
         self.E_m, self.O_m = float(E_m), float(O_m)
 
     def hold(self) -> None:
@@ -138,24 +156,38 @@ class ActuatorCore:
 
     def step(self, measured_mps: Sequence[float] | Array) -> ActuatorOutput:
         """One control tick on the measured rim speeds; returns the commands and the law's internals."""
+        t = self.tick(measured_mps)
+        return ActuatorOutput(
+            u=np.array(t.u),
+            v_d=np.array(t.v_d),
+            e=np.array(t.e),
+            u_ff=np.array(t.u_ff),
+            u_fb=np.array(t.u_fb),
+            chi_hat=np.array(t.chi_hat),
+            barrier_saturated=t.barrier_saturated,
+        )
+
+    def tick(self, measured_mps: Sequence[float] | Array) -> ActuatorTick:
+        """:meth:`step` with its results as lists of floats.
+
+        The law runs on plain floats, as :class:`Rac` does, elementwise in the order the array form had, so
+        the results are the same bits: at four wheels and 100 Hz, numpy's per-call overhead cost more than
+        the arithmetic.
+        """
         meas = np.asarray(measured_mps, dtype=np.float64)
         if meas.shape != (N_WHEELS,):
             raise ActuatorError(f"expected {N_WHEELS} wheel speeds, got shape {meas.shape}")
+        m = meas.tolist()
         if self.v_filt is None:
-            self.v_filt = meas.copy()
+            v_filt = m
         else:
-            self.v_filt = self.v_filt + self._filter_a * (meas - self.v_filt)
-        e = self.v_filt - self.v_d
-        r = self.rac.step(e, self.E_m, self.O_m, self.dt_s)
-        u_ff = self.u_ff if self.mode != "fb_only" else np.zeros(N_WHEELS)
-        u_fb = r.u_fb if self.mode != "ff_only" else np.zeros(N_WHEELS)
-        u = np.clip(u_ff + u_fb, -1.0, 1.0)
-        return ActuatorOutput(
-            u=u,
-            v_d=self.v_d.copy(),
-            e=e,
-            u_ff=u_ff.copy(),
-            u_fb=u_fb,
-            chi_hat=r.chi_hat,
-            barrier_saturated=r.barrier_saturated,
-        )
+            a = self._filter_a
+            v_filt = [f + a * (x - f) for f, x in zip(self.v_filt, m, strict=True)]
+        self.v_filt = v_filt
+        e = [f - d for f, d in zip(v_filt, self._v_d, strict=True)]
+        u_fb, chi_hat, b = self.rac.step_floats(e, self.E_m, self.O_m, self.dt_s)
+        u_ff = self._u_ff if self.mode != "fb_only" else [0.0] * N_WHEELS
+        if self.mode == "ff_only":
+            u_fb = [0.0] * N_WHEELS
+        u = [min(max(f + g, -1.0), 1.0) for f, g in zip(u_ff, u_fb, strict=True)]
+        return ActuatorTick(u, list(self._v_d), e, list(u_ff), u_fb, chi_hat, b.saturated)

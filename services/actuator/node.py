@@ -43,7 +43,7 @@ import threading
 import time
 from dataclasses import dataclass
 
-from services.actuator.core import ActuatorCore, ActuatorOutput
+from services.actuator.core import ActuatorCore, ActuatorTick
 from services.actuator.guard import CommandGuard, GuardedCommand, GuardStatus
 from shared.bus import AliveSet, Bus, CallbackGate, Received
 from shared.geometry import sides_to_body
@@ -215,7 +215,7 @@ class ActuatorNode:
             self.core.set_command(applied.v_mps, applied.omega_radps, applied.E_m, applied.O_m)
         elif applied.status != GuardStatus.IDLE or self.core.E_m is not None:
             self.core.hold()
-        out = self.core.step(state.wheel_speed_mps)
+        out = self.core.tick(state.wheel_speed_mps)
         self._publish(state, out)
         if self._counting_ticks:
             # Only a run() that counts ticks needs waking: waking it at every 100 Hz tick is a thread
@@ -230,17 +230,21 @@ class ActuatorNode:
         if isinstance(msg, WheelState):
             self._pub_cmd.put(WheelCmd(stamp_s=msg.stamp_s, u=[0.0] * N_WHEELS))
 
-    def _publish(self, state: WheelState, out: ActuatorOutput) -> None:
-        u = [float(x) for x in out.u]
+    def _publish(self, state: WheelState, out: ActuatorTick) -> None:
+        # Built with validation as every message is (a non-finite output fails here and the gate answers
+        # with neutral drives), numbered with the publisher's next sequence number so that its put need not
+        # copy the message to number it (the node's lock serializes every put of these publishers).
+        u = out.u
         telemetry = ActuatorTelemetry(
-            v_d_mps=[float(x) for x in out.v_d],
-            e_mps=[float(x) for x in out.e],
-            u_ff=[float(x) for x in out.u_ff],
-            u_fb=[float(x) for x in out.u_fb],
-            chi_hat=[float(x) for x in out.chi_hat],
+            v_d_mps=out.v_d,
+            e_mps=out.e,
+            u_ff=out.u_ff,
+            u_fb=out.u_fb,
+            chi_hat=out.chi_hat,
             barrier_saturated=out.barrier_saturated,
         )
-        self._pub_cmd.put(WheelCmd(stamp_s=state.stamp_s, u=u, telemetry=telemetry))
+        pub_cmd = self._pub_cmd
+        pub_cmd.put(WheelCmd(stamp_s=state.stamp_s, seq=pub_cmd.next_seq, u=u, telemetry=telemetry))
         if self.stats.ticks % TELEMETRY_EVERY == 0:
             speeds = state.wheel_speed_mps
             track = self.core.track_m
@@ -248,9 +252,11 @@ class ActuatorNode:
                 0.5 * (speeds[0] + speeds[2]), 0.5 * (speeds[1] + speeds[3]), track
             )
             cmd = self.command
-            self._pub_telemetry.put(
+            pub_telemetry = self._pub_telemetry
+            pub_telemetry.put(
                 Telemetry(
                     stamp_s=state.stamp_s,
+                    seq=pub_telemetry.next_seq,
                     v_ref_mps=cmd.v_mps if cmd is not None else 0.0,
                     omega_ref_radps=cmd.omega_radps if cmd is not None else 0.0,
                     v_meas_mps=v_meas,

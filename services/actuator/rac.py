@@ -54,6 +54,9 @@ def barrier(E_m: float, O_m: float, ratio_max: float) -> Barrier:
     return Barrier(math.log1p(-ratio) ** 2, saturated)
 
 
+NO_BARRIER = Barrier(0.0, False)  # no safety circle known yet: the proportional part alone
+
+
 @dataclass(frozen=True)
 class RacOutput:
     u_fb: Array  # feedback part, -eps e / 2 - gamma e B chi_hat
@@ -63,15 +66,30 @@ class RacOutput:
 
 
 class Rac:
-    """State (chi_hat per wheel) and one step of the law."""
+    """State (chi_hat per wheel) and one step of the law.
+
+    The law runs on plain floats (:meth:`step_floats`): for four wheels a numpy array operation costs more
+    in call overhead than its arithmetic, and the actuator answers 100 wheel states a second. The operations
+    are the same, in the same order, as the vectorized form, so the results are the same bits.
+    """
 
     def __init__(self, params: RacParams, n_wheels: int = 4) -> None:
         self.params = params
         self.n = n_wheels
-        self.chi_hat = np.full(n_wheels, params.chi_hat0)
+        self._chi: list[float] = []
+        self.reset()
+
+    @property
+    def chi_hat(self) -> Array:
+        """chi_hat per wheel (a copy of the law's state)."""
+        return np.array(self._chi)
+
+    @chi_hat.setter
+    def chi_hat(self, value: Array) -> None:
+        self._chi = np.asarray(value, dtype=np.float64).tolist()
 
     def reset(self) -> None:
-        self.chi_hat = np.full(self.n, self.params.chi_hat0)
+        self._chi = [float(self.params.chi_hat0)] * self.n
 
     def step(self, e_mps: Array, E_m: float | None, O_m: float | None, dt_s: float) -> RacOutput:
         """Feedback for errors ``e_mps`` (v - v_d per wheel), then advance chi_hat by ``dt_s``.
@@ -82,18 +100,30 @@ class Rac:
         e = np.asarray(e_mps, dtype=np.float64)
         if e.shape != (self.n,):
             raise RacError(f"expected {self.n} tracking errors, got shape {e.shape}")
-        if not np.all(np.isfinite(e)):
+        u_fb, chi, b = self.step_floats(e.tolist(), E_m, O_m, dt_s)
+        return RacOutput(
+            u_fb=np.array(u_fb), chi_hat=np.array(chi), barrier=b.value, barrier_saturated=b.saturated
+        )
+
+    def step_floats(
+        self, e: list[float], E_m: float | None, O_m: float | None, dt_s: float
+    ) -> tuple[list[float], list[float], Barrier]:
+        """:meth:`step` on a list of ``n`` floats: ``(u_fb, chi_hat used, barrier)``."""
+        if len(e) != self.n:
+            raise RacError(f"expected {self.n} tracking errors, got {len(e)}")
+        if not all(map(math.isfinite, e)):
             raise RacError("tracking errors must be finite")
         if dt_s <= 0 or not math.isfinite(dt_s):
             raise RacError(f"time step must be positive and finite, got {dt_s}")
         p = self.params
-        if E_m is None or O_m is None:
-            b = Barrier(0.0, False)
-        else:
-            b = barrier(E_m, O_m, p.barrier_ratio_max)
-        chi = self.chi_hat.copy()
-        u_fb = -0.5 * p.epsilon * e - p.gamma * e * b.value * chi
+        b = NO_BARRIER if E_m is None or O_m is None else barrier(E_m, O_m, p.barrier_ratio_max)
+        chi = self._chi
+        B, gamma = b.value, p.gamma
+        # Grouped as the vectorized law was: (-eps / 2) e - ((gamma e) B) chi_hat, and the exact zero-order
+        # hold chi' = a chi + ((1 - a) (2 / delta)) ((gamma e) e) B.
+        k_p = -0.5 * p.epsilon
         a = math.exp(-0.5 * p.delta * dt_s)
-        forcing = p.gamma * e * e * b.value
-        self.chi_hat = a * chi + (1.0 - a) * (2.0 / p.delta) * forcing
-        return RacOutput(u_fb=u_fb, chi_hat=chi, barrier=b.value, barrier_saturated=b.saturated)
+        k_chi = (1.0 - a) * (2.0 / p.delta)
+        u_fb = [k_p * ei - gamma * ei * B * ci for ei, ci in zip(e, chi, strict=True)]
+        self._chi = [a * ci + k_chi * (gamma * ei * ei * B) for ei, ci in zip(e, chi, strict=True)]
+        return u_fb, chi, b
