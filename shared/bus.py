@@ -44,7 +44,19 @@ from typing import Any, BinaryIO, Generic, Literal, TypeVar
 
 import zenoh
 
-from shared.keys import PREFIX, Topic, alive_key, alive_pattern, check_id, key, parse_alive_key, parse_key
+from shared.keys import (
+    PREFIX,
+    Topic,
+    alive_key,
+    alive_pattern,
+    check_id,
+    heartbeat_key,
+    heartbeat_pattern,
+    key,
+    parse_alive_key,
+    parse_key,
+)
+from shared.lossy import AliveMerge, EventRefresher, Heartbeat
 from shared.messages import TOPIC_MODELS, Message, MessageError, decode, encode
 from shared.settings import BusSettings, RecordSettings
 
@@ -232,6 +244,13 @@ ZENOH_DEFAULT_TX_QUEUE = 2
 TX_QUEUE_BATCHES = 16  # Zenoh allows at most 16 (its ring buffer, RBLEN)
 # How a client redials its router after losing it (zenoh_config).
 RECONNECT_RETRY = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2.0}
+# How long one attempt waits for the other side's handshake, and what a lossy (UDP) session waits instead.
+OPEN_TIMEOUT_KEY = "transport/unicast/open_timeout"
+ACCEPT_TIMEOUT_KEY = "transport/unicast/accept_timeout"  # the same for the listening side (Zenoh: 10 s too)
+LEASE_KEY = "transport/link/tx/lease"
+LOSSY_LEASE_MS = 3_000
+ZENOH_DEFAULTS_MS = {OPEN_TIMEOUT_KEY: 10_000, ACCEPT_TIMEOUT_KEY: 10_000, LEASE_KEY: 10_000}
+LOSSY_OPEN_TIMEOUT_MS = 1_000
 
 
 def zenoh_config(bus: BusSettings) -> zenoh.Config:
@@ -268,6 +287,22 @@ def zenoh_config(bus: BusSettings) -> zenoh.Config:
     # ``goalreach deploy init`` write the same; a config file that sets its own retry keeps it.
     if bus.connect and json.loads(conf.get_json("connect/retry")) is None:
         conf.insert_json5("connect/retry", json.dumps(RECONNECT_RETRY))
+    # Over UDP a handshake datagram can be lost, and Zenoh then waits its whole open timeout (10 s) before
+    # the next attempt: measured, a supervisor behind the 5 % relay gave up joining after two such waits and
+    # the row never started. A second here lets the retry above try again about ten times as often.
+    # The listening side likewise (its accept timeout), and the lease: when only the last handshake datagram
+    # (the router's OpenAck) is lost, the router holds an open transport for this session and refuses its
+    # next attempts until that transport's lease runs out (10 s by default; seen in Zenoh's debug log with
+    # /tmp-only probes at 20 % loss: 1 of 10 opens failed after 20 s). A 3 s lease, still 4 keep-alives per
+    # lease, frees it sooner; at 5 % loss 4 keep-alives in a row are lost once in a day of an idle session.
+    if _lossy(conf):
+        for key_path, lossy_ms in (
+            (OPEN_TIMEOUT_KEY, LOSSY_OPEN_TIMEOUT_MS),
+            (ACCEPT_TIMEOUT_KEY, LOSSY_OPEN_TIMEOUT_MS),
+            (LEASE_KEY, LOSSY_LEASE_MS),
+        ):
+            if json.loads(conf.get_json(key_path)) == ZENOH_DEFAULTS_MS[key_path]:
+                conf.insert_json5(key_path, json.dumps(lossy_ms))
     return conf
 
 
@@ -275,14 +310,41 @@ def zenoh_config(bus: BusSettings) -> zenoh.Config:
 def open_session(bus: BusSettings) -> Iterator[zenoh.Session]:
     """Open a Zenoh session for the settings and close it on exit (an unclosed session can hang exit)."""
     conf = zenoh_config(bus)
-    session = zenoh.open(conf)
-    if _lossy(conf):
+    lossy = _lossy(conf)
+    session = _open_lossy(bus) if lossy and bus.connect else zenoh.open(conf)
+    if lossy:
         _LOSSY_SESSIONS.add(id(session))
     try:
         yield session
     finally:
         _LOSSY_SESSIONS.discard(id(session))
         session.close()
+
+
+# One try of a lossy session at joining before a fresh session tries (open_session, _open_lossy).
+LOSSY_JOIN_TRY_S = 5.0
+
+
+def _open_lossy(bus: BusSettings) -> zenoh.Session:
+    """Join over a lossy link: fresh sessions, each allowed ``LOSSY_JOIN_TRY_S``, until the connect timeout.
+
+    One session's own retries were not enough: in /tmp-only probes through the relay at 20 % loss, 1 of 10
+    sessions made ten attempts in 20 s and had no answer to any (the router's debug log: each accept
+    waited for a handshake datagram that never came), while every fresh session after it joined within 3 s.
+    A fresh session is a new Zenoh id and new sockets, so whatever the router still holds of the old one
+    cannot swallow its handshake.
+    """
+    deadline = time.monotonic() + bus.connect_timeout_s
+    while True:
+        left = deadline - time.monotonic()
+        try_s = min(LOSSY_JOIN_TRY_S, max(left, 0.1))
+        conf = zenoh_config(bus.model_copy(update={"connect_timeout_s": try_s}))
+        try:
+            return zenoh.open(conf)
+        except zenoh.ZError:
+            if time.monotonic() + 0.1 >= deadline:
+                raise
+            log.warning("no answer over the lossy link in %.1f s; joining again with a fresh session", try_s)
 
 
 # Sessions (by id, while open) with a link that can lose a declaration: Zenoh over UDP.
@@ -459,7 +521,9 @@ class Recorder:
 
     def mark(self, kind: str, topic: Topic, stamp_s: float, t_s: float) -> None:
         """Note that a message of ``topic`` stamped ``stamp_s`` was put or received (``kind``) at ``t_s``."""
-        self._marks.append((t_s, kind, topic.value, stamp_s))  # one append: atomic, no lock on the hot path
+        # One append: atomic, no lock on the hot path. The topic itself: a StrEnum formats as its value in
+        # close(), and its .value is an enum property lookup on every mark.
+        self._marks.append((t_s, kind, topic, stamp_s))
 
     def close(self) -> None:
         with self._lock:
@@ -560,9 +624,15 @@ class TypedPublisher(Generic[M]):
         self._recorder = recorder if recorder is not None and recorder.wants(topic) else None
         self._timing = recorder if recorder is not None and recorder.timing else None
 
+    @property
+    def next_seq(self) -> int:
+        """The sequence number of the next put: a caller that serializes its own puts builds its message with
+        it, and :meth:`put` need not copy the (frozen) message to number it."""
+        return self.origin.seq
+
     def put(self, msg: M) -> None:
         with self._lock:
-            if msg.seq == 0:
+            if msg.seq == 0 and self.origin.seq != 0:  # numbering the first put 0 changes nothing
                 msg = msg.model_copy(update={"seq": self.origin.seq})
             payload = encode(msg)
             if self._timing is not None:
@@ -639,7 +709,10 @@ class CallbackGate:
     """
 
     def __init__(self, on_error: Callable[[Received, Exception], None] | None = None) -> None:
-        self.lock = threading.Condition(threading.Lock())
+        # The callbacks take the condition's mutex itself: the same lock, without the condition's Python-level
+        # __enter__ and __exit__ on every message.
+        self._mutex = threading.Lock()
+        self.lock = threading.Condition(self._mutex)
         self.closed = False  # set under the lock
         self.on_error = on_error
         self.errors = 0  # handler exceptions caught
@@ -648,7 +721,7 @@ class CallbackGate:
 
     def wrap(self, handle: Callable[[Received], None]) -> Callable[[Received], None]:
         def on_message(item: Received) -> None:
-            with self.lock:
+            with self._mutex:
                 if not self.closed:
                     self.call(handle, item)
 
@@ -687,27 +760,34 @@ REDECLARE_CHECK_S = 0.25
 
 
 def redeclare_key(key_expr: str, attempt: int) -> str:
-    """A key expression that matches every key ``key_expr`` matches, spelled differently for each attempt.
+    """``key_expr`` spelled for a lossy session's ``attempt``-th declaration (1, 2, ...; 0: as it is): the
+    same keys matched, no key-expression mapping declared, a different spelling each time.
 
-    The same spelling would not do: Zenoh maps a declared key expression to a small number once per session
-    and sends later declarations on it by that number, so where the mapping itself was lost, the router
-    rejects every later declaration of the same key ("Unknown wire expr"; seen with a subscriber declared
-    during total loss). A ``$*`` (any characters, none included) in the last chunk, at a position that
-    moves with the attempt, gives a new mapping each time and still matches the key itself; what else it
-    matches, the subscription's :class:`Intake` drops (its key check is exact).
+    Zenoh maps key expressions to small numbers once per session and sends later messages by number: a
+    declared key itself, and for a key with a wildcard the part before its first wildcard chunk (a
+    *prefix*: ``goalreach/r1/`` for ``goalreach/r1/pose$*``), which every later key starting with it then
+    reuses, puts included. Over UDP the one datagram that carried a mapping can be lost, and the router then
+    refuses everything sent on it for the rest of the session ("Unknown wire expr", "Route data with unknown
+    scope"). Measured in ``goalreach experiment impair`` (UDP 5 %, seed 1): a lost prefix mapping left the
+    supervisor deaf to every respelled stream and its heartbeats unrouted for minutes. So a ``$*`` (any
+    characters, none included) goes into the *first* chunk: nothing precedes the first wildcard chunk, Zenoh
+    declares no mapping, and every declaration carries its whole key. It moves with the attempt
+    (``$*goalreach/...``, ``g$*oalreach/...``, ...: the spellings cycle). What else the spelling matches
+    (``xgoalreach/...``), the subscription's :class:`Intake` drops (its key check is exact).
     """
-    head, _, last = key_expr.rpartition("/")
-    at = len(last) - (attempt - 1) % (len(last) + 1)
-    if attempt <= 0 or last in ("*", "**") or "$*" in last:
+    head, sep, rest = key_expr.partition("/")
+    if attempt <= 0 or head in ("*", "**") or "$*" in head:
         return key_expr
-    return f"{head}/{last[:at]}$*{last[at:]}"
+    at = (attempt - 1) % (len(head) + 1)
+    return f"{head[:at]}$*{head[at:]}{sep}{rest}"
 
 
 class Watched:
     """One stream subscription the :class:`Resubscriber` follows."""
 
-    def __init__(self, topic: Topic, key_expr: str, callback: Callable[[zenoh.Sample], None]) -> None:
+    def __init__(self, topic: Topic | str, key_expr: str, callback: Callable[[zenoh.Sample], None]) -> None:
         self.topic = topic
+        self.name = topic.value if isinstance(topic, Topic) else topic
         self.key_expr = key_expr
         self.callback = callback
         self.sub: Any = None
@@ -727,7 +807,7 @@ class Resubscriber:
     nothing for ``REDECLARE_AFTER_S`` is undeclared and declared anew (not doubled: a doubled one would
     deliver every sample twice; a silent stream loses nothing in the gap), then after twice as long, up to
     ``REDECLARE_MAX_S``; any sample resets the back-off. Over a lossy session (``respell``: a UDP link)
-    each attempt spells the key differently (:func:`redeclare_key`), because a lost key mapping makes the
+    every declaration spells the key differently (:func:`redeclare_key`), because a lost key mapping makes the
     router refuse every later declaration of the same spelling. Over TCP and TLS a declaration is never
     lost, so there this fires only where a stream stopped for its own reasons (a dead producer), costs one
     declaration per back-off step, and keeps the exact key, which is what the access control of ``goalreach
@@ -747,10 +827,12 @@ class Resubscriber:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
-    def declare(self, topic: Topic, key_expr: str, callback: Callable[[zenoh.Sample], None]) -> Watched:
+    def declare(self, topic: Topic | str, key_expr: str, callback: Callable[[zenoh.Sample], None]) -> Watched:
         """Declare ``callback`` on ``key_expr`` and follow it; the callback must call :meth:`heard`."""
         entry = Watched(topic, key_expr, callback)
-        entry.sub = self._session.declare_subscriber(key_expr, callback)
+        # A lossy session declares no mapping from the first declaration on (redeclare_key).
+        first = redeclare_key(key_expr, 1) if self._respell else key_expr
+        entry.sub = self._session.declare_subscriber(first, callback)
         with self._lock:
             self._watched.append(entry)
             if self._thread is None:
@@ -783,7 +865,7 @@ class Resubscriber:
             pass  # a closing session took it already
         try:
             entry.attempts += 1
-            spelled = redeclare_key(entry.key_expr, entry.attempts) if self._respell else entry.key_expr
+            spelled = redeclare_key(entry.key_expr, entry.attempts + 1) if self._respell else entry.key_expr
             entry.sub = self._session.declare_subscriber(spelled, entry.callback)
         except zenoh.ZError as exc:
             self._drops.event("redeclare", f"{entry.key_expr}: could not declare again: {exc}", exc)
@@ -791,9 +873,9 @@ class Resubscriber:
             return
         entry.heard = now
         entry.after_s = min(2.0 * entry.after_s, REDECLARE_MAX_S)
-        BusStats._bump(self._stats.redeclared, entry.topic.value)
+        BusStats._bump(self._stats.redeclared, entry.name)
         self._drops.warn(
-            f"{entry.topic.value}:redeclare",
+            f"{entry.name}:redeclare",
             f"{entry.key_expr}: nothing heard for {silent_s:.1f} s; subscription declared again",
             what="silent stream",
         )
@@ -801,7 +883,7 @@ class Resubscriber:
     def followed(self) -> list[tuple[str, str, int]]:
         """``(topic, key expression declared now, times declared again)`` of every followed subscription."""
         with self._lock:
-            return [(e.topic.value, str(e.sub.key_expr), e.attempts) for e in self._watched if not e.closed]
+            return [(e.name, str(e.sub.key_expr), e.attempts) for e in self._watched if not e.closed]
 
     def close(self) -> None:
         """Stop following and undeclare every followed subscription."""
@@ -916,6 +998,8 @@ class Bus:
         # subscriptions are respelled (SessionPut, Resubscriber).
         self.lossy = id(session) in _LOSSY_SESSIONS
         self.resubscriber = Resubscriber(session, self.stats, self._drops, self.lossy)
+        # Event subscriptions declared anew now and then over a lossy session (shared.lossy).
+        self.events = EventRefresher(session, redeclare_key) if self.lossy else None
 
     # -- publishing --------------------------------------------------------------------------------
 
@@ -977,7 +1061,9 @@ class Bus:
             on_message(Received(topic, sender, msg))
             stats.add_callback_time(name, time.perf_counter() - handed)
 
-        if topic in EVENT_TOPICS:
+        if topic in EVENT_TOPICS and self.events is not None:
+            self.events.declare(intake.key_expr, callback)
+        elif topic in EVENT_TOPICS:
             self._entities.append(self.session.declare_subscriber(intake.key_expr, callback))
         else:
             watched = self.resubscriber.declare(topic, intake.key_expr, callback)
@@ -1004,35 +1090,68 @@ class Bus:
         self._entities.extend([pong, sub])
 
     def declare_alive(self) -> zenoh.LivelinessToken:
-        """Hold this service's liveliness token until the bus is closed."""
+        """Hold this service's liveliness token until the bus is closed; over a lossy session also beat on
+        its key (:class:`shared.lossy.Heartbeat`), since the token's one declaration may be lost."""
         token = self.session.liveliness().declare_token(alive_key(self.robot_id, self.service))
         self._entities.append(token)
+        if self.lossy:
+            self._entities.append(Heartbeat(self.session, heartbeat_key(self.robot_id, self.service)))
         return token
 
     def watch_alive(
         self, on_change: Callable[[str, str, bool], None], *, robot_id: str | None = None
     ) -> zenoh.Subscriber[None]:
-        """Call ``on_change(robot_id, service, alive)`` for tokens present now and every later change."""
+        """Call ``on_change(robot_id, service, alive)`` for tokens present now and every later change.
+
+        A service counts alive while its token is present or its heartbeat (sent over lossy links) is
+        fresh (:class:`shared.lossy.AliveMerge`); without heartbeats that is the tokens alone."""
 
         watched = robot_id or self.robot_id
+        merge = AliveMerge(on_change)
+        self._entities.append(merge)
 
-        def callback(sample: zenoh.Sample) -> None:
+        def parse(sample: zenoh.Sample, what: str) -> tuple[str, str] | None:
             # A token may be declared on a wildcard (goalreach/*/alive/supervisor): it names no robot and
             # no service, so it must not count as one.
             try:
-                rid, service = parse_alive_key(str(sample.key_expr))
+                kind = "alive" if what == "liveliness token" else "heartbeat"
+                rid, service = parse_alive_key(str(sample.key_expr), kind)
                 check_id(rid, "robot id")
                 check_id(service, "service name")
                 if watched != "*" and rid != watched:
                     raise ValueError(f"not robot {watched}'s")
             except ValueError as exc:
                 BusStats._bump(self.stats.wrong_key, "alive")
-                self._drops.warn("alive:key", f"liveliness token {sample.key_expr}: {exc}")
-                return
-            on_change(rid, service, sample.kind == zenoh.SampleKind.PUT)
+                self._drops.warn("alive:key", f"{what} {sample.key_expr}: {exc}")
+                return None
+            return rid, service
 
-        sub = self.session.liveliness().declare_subscriber(alive_pattern(watched), callback, history=True)
+        def callback(sample: zenoh.Sample) -> None:
+            pair = parse(sample, "liveliness token")
+            if pair is not None:
+                merge.token(pair[0], pair[1], sample.kind == zenoh.SampleKind.PUT)
+
+        beats: Watched | None = None
+
+        def on_beat(sample: zenoh.Sample) -> None:
+            if beats is not None:
+                Resubscriber.heard(beats)
+            if sample.kind != zenoh.SampleKind.PUT or len(sample.payload) > MAX_PING_BYTES:
+                return
+            pair = parse(sample, "heartbeat")
+            if pair is not None:
+                merge.beat(*pair)
+
+        # On a lossy session spelled so that no mapping is declared (redeclare_key): a lost prefix mapping
+        # would refuse the tokens declared after it under the same prefix.
+        pattern = redeclare_key(alive_pattern(watched), 1) if self.lossy else alive_pattern(watched)
+        sub = self.session.liveliness().declare_subscriber(pattern, callback, history=True)
         self._entities.append(sub)
+        if self.lossy:
+            # The beats' own declaration may be lost too: follow it like a stream.
+            beats = self.resubscriber.declare("heartbeat", heartbeat_pattern(watched), on_beat)
+        else:
+            self._entities.append(self.session.declare_subscriber(heartbeat_pattern(watched), on_beat))
         return sub
 
     def reject(self, topic: Topic, reason: str, text: str) -> None:
@@ -1044,6 +1163,8 @@ class Bus:
     def close(self) -> None:
         """Undeclare everything this bus declared (the session stays open)."""
         self.resubscriber.close()
+        if self.events is not None:
+            self.events.undeclare()
         for entity in reversed(self._entities):
             try:
                 entity.undeclare()

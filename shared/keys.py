@@ -59,6 +59,18 @@ def alive_pattern(robot_id: str = "*") -> str:
     return f"{PREFIX}/{rid}/alive/*"
 
 
+def heartbeat_key(robot_id: str, service: str) -> str:
+    """Where a service beats over a lossy link (shared/lossy.py). Not its token's key: a session that
+    declared the token maps that key to a number, and a put on it would go out on the (maybe lost) map."""
+    return f"{PREFIX}/{check_id(robot_id, 'robot id')}/heartbeat/{check_id(service, 'service name')}"
+
+
+def heartbeat_pattern(robot_id: str = "*") -> str:
+    """Pattern matching the heartbeats of one robot (or of every robot with ``*``)."""
+    rid = robot_id if robot_id == "*" else check_id(robot_id, "robot id")
+    return f"{PREFIX}/{rid}/heartbeat/*"
+
+
 def parse_key(key_expr: str) -> tuple[str, str]:
     """Split ``goalreach/<robot_id>/<rest>`` into ``(robot_id, rest)``."""
     parts = key_expr.split("/", 2)
@@ -67,10 +79,10 @@ def parse_key(key_expr: str) -> tuple[str, str]:
     return parts[1], parts[2]
 
 
-def parse_alive_key(key_expr: str) -> tuple[str, str]:
-    """Split a liveliness key into ``(robot_id, service)``."""
+def parse_alive_key(key_expr: str, kind: str = "alive") -> tuple[str, str]:
+    """Split a liveliness key (or with ``kind="heartbeat"`` a heartbeat key) into ``(robot_id, service)``."""
     robot_id, rest = parse_key(key_expr)
-    kind, _, service = rest.partition("/")
-    if kind != "alive" or not service:
-        raise ValueError(f"not a liveliness key: {key_expr!r}")
+    found, _, service = rest.partition("/")
+    if found != kind or not service:
+        raise ValueError(f"not a {'liveliness' if kind == 'alive' else kind} key: {key_expr!r}")
     return robot_id, service

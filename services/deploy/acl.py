@@ -15,7 +15,8 @@ The policy is default-deny, in both directions of the router:
 
 * ingress (the identity sends to the router): ``put`` only on the keys it produces, ``declare_subscriber``
   only on the keys it consumes, a liveliness token only under its own name, a liveliness subscriber only
-  on its robots' tokens;
+  on its robots' tokens, and the heartbeats of lossy links (:mod:`shared.lossy`): puts on its own
+  ``goalreach/<id>/heartbeat/<service>``, a subscriber on its robots' heartbeats;
 * egress (the router forwards to the identity): ``put`` only of the keys it consumes, subscriber
   declarations only on the keys it produces (without them a client's publisher believes nobody listens
   and sends nothing: measured), liveliness tokens of its robots.
@@ -36,7 +37,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from services.launcher import ROBOT_SERVICES  # services that run once per robot, in start order
-from shared.keys import PREFIX, Topic, alive_key, check_id, key
+from shared.keys import PREFIX, Topic, alive_key, check_id, heartbeat_key, key
 
 # Services that serve every robot of the deployment. "experiments" is the experiment runner and the test
 # harness: it injects missions and faults like the mission service and observes every stream.
@@ -146,6 +147,8 @@ class Grants:
     sub_out: list[str]
     token_in: list[str]
     alive_watch: list[str]
+    beat_in: list[str]  # heartbeats over lossy links (shared/lossy.py): its own
+    beat_watch: list[str]  # and where it watches tokens
 
 
 def grants(
@@ -174,6 +177,8 @@ def grants(
         sub_out=list(put_in),
         token_in=[alive_key(r, service) for r in mine],
         alive_watch=alive_watch,
+        beat_in=[heartbeat_key(r, service) for r in mine],
+        beat_watch=[w.replace("/alive/", "/heartbeat/") for w in alive_watch],
     )
 
 
@@ -202,6 +207,12 @@ def access_control(robots: Sequence[str], contract: dict[Topic, Flow] = CONTRACT
         mine.append(_rule(f"{who}: own token", INGRESS, ["liveliness_token"], g.token_in))
         mine.append(_rule(f"{who}: watch tokens", INGRESS, ["declare_liveliness_subscriber"], g.alive_watch))
         mine.append(_rule(f"{who}: see tokens", EGRESS, ["liveliness_token"], g.alive_watch))
+        # Heartbeats (shared/lossy.py): puts on the identity's own token key only, heard where its tokens
+        # are watched; on TLS links none is sent, the watch is declared all the same.
+        mine.append(_rule(f"{who}: own heartbeat", INGRESS, ["put"], g.beat_in))
+        mine.append(_rule(f"{who}: heartbeat watchers", EGRESS, ["declare_subscriber"], g.beat_in))
+        mine.append(_rule(f"{who}: watch heartbeats", INGRESS, ["declare_subscriber"], g.beat_watch))
+        mine.append(_rule(f"{who}: hear heartbeats", EGRESS, ["put"], g.beat_watch))
         rules += mine
         # Both must match (Zenoh takes the Cartesian product of the lists: items across lists are AND).
         subjects.append({"id": who, "usernames": [who], "cert_common_names": [who]})

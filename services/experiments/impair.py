@@ -31,7 +31,9 @@ hand every message of 3 KiB or more over shared memory and only a 20-byte descri
 Declarations cross the lossy link too and are never repeated: a lost ``DeclareKeyExpr`` makes the router
 drop every later put of that publisher ("Route data with unknown scope"), which is why a row notes an
 observer that heard no supervisor state, and why the mission waits for the loop to close (a session whose
-handshake lost a datagram opens only after Zenoh's 10 s open timeout).
+handshake lost a datagram tries again after a second on a lossy session: ``shared.bus.LOSSY_OPEN_TIMEOUT_MS``,
+Zenoh's own open timeout being 10 s). Since this was measured, lossy sessions also beat, refresh their event
+subscriptions and respell a silent one (README "Dead routes over a lossy link").
 
 With ``fault`` (``goalreach experiment impair`` sets ``pose_jump`` by default) the mission gets the next goal
 of the sequence as a fault leg: once the row's last goal is reached and the robot drives again, the mission

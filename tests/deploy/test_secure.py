@@ -447,7 +447,7 @@ def test_authenticated_identity_cannot_put_keys_it_does_not_produce(
         assert INTRUDER_SEQ not in everything.seqs(topic), f"an intruder's {topic.value} reached the runner"
 
 
-def test_identity_cannot_eavesdrop_or_impersonate_a_token(sessions: Sessions) -> None:
+def test_identity_cannot_eavesdrop_or_impersonate_a_token_or_heartbeat(sessions: Sessions) -> None:
     planner = sessions.bus("planner")
     overheard = Collector()
     planner.subscribe(Topic.WHEEL_CMD, overheard.push)  # not a consumer of wheel_cmd
@@ -467,10 +467,20 @@ def test_identity_cannot_eavesdrop_or_impersonate_a_token(sessions: Sessions) ->
     pub = sessions.bus("actuator").publisher(Topic.WHEEL_CMD)
     assert put_until(pub, sample(Topic.WHEEL_CMD, SENTINEL_SEQ), lambda: len(received.items) >= 3)
     assert seen.wait_for("r1", {"planner"}, 5.0)
+    # Heartbeats (which count as alive, shared/lossy.py) under another service's and robot's name.
+    for _ in range(5):
+        planner.session.put("goalreach/r1/heartbeat/actuator", b"1")
+        planner.session.put("goalreach/r2/heartbeat/planner", b"1")
+        time.sleep(0.05)
     time.sleep(0.3)
     assert overheard.seqs(Topic.WHEEL_CMD) == [], "the planner overheard wheel commands"
-    assert wildcard == [], f"a goalreach/** subscriber got {wildcard[:3]}"
-    assert not seen.is_alive("r1", "actuator"), "the planner's token passed for the actuator"
+    # Its own session hands the planner's own puts (the heartbeats above) to its own subscriber, no router
+    # involved; nothing else may reach it.
+    foreign = [
+        k for k in wildcard if k not in ("goalreach/r1/heartbeat/actuator", "goalreach/r2/heartbeat/planner")
+    ]
+    assert foreign == [], f"a goalreach/** subscriber got {foreign[:3]}"
+    assert not seen.is_alive("r1", "actuator"), "the planner's token or beat passed for the actuator"
     assert not fleet.is_alive("r2", "planner"), "r1's planner passed for r2's"
 
 

@@ -35,15 +35,22 @@ def wait(cond: Callable[[], bool], timeout_s: float) -> bool:
 
 def test_each_respelling_matches_the_key_and_differs_from_the_last() -> None:
     k = key("r1", Topic.CLOCK)
-    spelled = [redeclare_key(k, n) for n in range(1, len("clock") + 2)]
+    spelled = [redeclare_key(k, n) for n in range(1, len("goalreach") + 2)]
     assert len(set(spelled)) == len(spelled), spelled
-    assert all(s != k and "$*" in s for s in spelled)
+    assert all(s != k and "$*" in s.split("/")[0] for s in spelled), "the wildcard is in the first chunk"
     for s in spelled:
         assert zenoh.KeyExpr(s).includes(zenoh.KeyExpr(k)), s
-        assert s.rsplit("/", 1)[0] == "goalreach/r1", "only the last chunk changes"
-    assert redeclare_key(k, len("clock") + 2) == spelled[0], "the spellings cycle (bounded)"
+        assert s.split("/", 1)[1] == "r1/clock", "only the first chunk changes"
+    assert redeclare_key(k, len("goalreach") + 2) == spelled[0], "the spellings cycle (bounded)"
     assert redeclare_key(k, 0) == k
-    assert redeclare_key("goalreach/r1/**", 3) == "goalreach/r1/**", "a wildcard is left alone"
+    # Patterns too: nothing before the first wildcard chunk, so Zenoh declares no prefix mapping for it.
+    assert redeclare_key("*/r1/**", 3) == "*/r1/**"
+    for pattern, member in (("goalreach/r1/heartbeat/*", "goalreach/r1/heartbeat/planner"),
+                            ("goalreach/*/pose", "goalreach/r7/pose")):  # fmt: skip
+        for n in range(1, 4):
+            spelled_pattern = redeclare_key(pattern, n)
+            assert "$*" in spelled_pattern.split("/")[0], spelled_pattern
+            assert zenoh.KeyExpr(spelled_pattern).includes(zenoh.KeyExpr(member))
 
 
 def _free_udp_port() -> int:
