@@ -985,12 +985,23 @@ class Bus:
     """Typed publish/subscribe and liveliness for one robot over an open session."""
 
     def __init__(
-        self, session: zenoh.Session, robot_id: str, service: str, recorder: Recorder | None = None
+        self,
+        session: zenoh.Session,
+        robot_id: str,
+        service: str,
+        recorder: Recorder | None = None,
+        *,
+        express: bool = True,
     ) -> None:
         self.session = session
         self.robot_id = robot_id
         self.service = service
         self.recorder = recorder
+        # Express puts leave at once, each its own batch. ``express=False`` lets puts that meet in the
+        # queue share a batch (at most Zenoh's 1 ms batching limit later): for a session that sends bursts
+        # larger than its queue's 16 batches, such as one simulator putting every robot's frame at once,
+        # where express puts past the 16th waited 1 ms and were dropped (services/robot/fleet.py).
+        self.express = express
         self._entities: list[Any] = []
         self._drops = _RateLimitedLog()
         self.stats = BusStats()
@@ -1013,7 +1024,7 @@ class Bus:
         """
         congestion = zenoh.CongestionControl.BLOCK if topic in EVENT_TOPICS else zenoh.CongestionControl.DROP
         key_expr = key(robot_id or self.robot_id, topic)
-        pub = self.declare_publisher(key_expr, congestion_control=congestion, express=True)
+        pub = self.declare_publisher(key_expr, congestion_control=congestion, express=self.express)
         typed: TypedPublisher[Any] = TypedPublisher(pub, topic, self.recorder, Origin(key_expr))
         self._entities.append(pub)
         return typed

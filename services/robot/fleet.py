@@ -13,7 +13,10 @@ its keys ``goalreach/<id>/...``, its liveliness token, its lock, its 0.2 s comma
 faults, its replay windows and stamp checks, its epoch. Nothing one robot receives reaches another. What is
 shared: the process (if it dies every robot's hardware stops answering, and each actuator's staleness
 guard and supervisor brake, as for a dead robot process), the pacing thread (a late period is late for
-every robot), and, without per-robot credentials, the Zenoh session.
+every robot), and, without per-robot credentials, the Zenoh session. That one session puts a frame's
+wheel states, truths and clocks of every robot in one burst, so its puts are batched (not express): as
+express puts, each its own batch, those past the link queue's 16 batches waited 1 ms and were dropped
+(measured at 10 robots: 18 skipped evaluations, all on r7-r10, the last robots of each tick).
 
 Secure deployments (``up --secure --robots ... --shared-simulator``): each robot's bus opens its own
 session with its own identity (``GOALREACH_SIM_ZENOH_CONFIGS=r1=PATH,r2=PATH``, written by the launcher
@@ -131,7 +134,10 @@ def serve_fleet(
                     if shared is None:
                         shared = stack.enter_context(open_session(settings.bus))
                     session = shared
-                bus = Bus(session, own.robot_id, SERVICE, Recorder.from_settings(own.record, SERVICE, fmt))
+                recorder = Recorder.from_settings(own.record, SERVICE, fmt)
+                # One session for every robot puts a frame's 3 N messages at once: batched, not express,
+                # or those past the link queue's 16 batches are dropped (shared.bus.Bus, express).
+                bus = Bus(session, own.robot_id, SERVICE, recorder, express=bool(configs))
                 stack.callback(bus.close)
                 robot = SimRobot(terrain=own.terrain)
                 robot.reset(seed=own.seed, pose=pose)
