@@ -1102,7 +1102,8 @@ class Bus:
 
     def declare_alive(self) -> zenoh.LivelinessToken:
         """Hold this service's liveliness token until the bus is closed; over a lossy session also beat on
-        its key (:class:`shared.lossy.Heartbeat`), since the token's one declaration may be lost."""
+        ``goalreach/<id>/heartbeat/<service>`` (:class:`shared.lossy.Heartbeat`), since the token's one
+        declaration may be lost."""
         token = self.session.liveliness().declare_token(alive_key(self.robot_id, self.service))
         self._entities.append(token)
         if self.lossy:
