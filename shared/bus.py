@@ -56,7 +56,7 @@ from shared.keys import (
     parse_alive_key,
     parse_key,
 )
-from shared.lossy import AliveMerge, EventRefresher, Heartbeat
+from shared.lossy import AliveMerge, EventRefresher, Heartbeat, stop_thread
 from shared.messages import TOPIC_MODELS, Message, MessageError, decode, encode
 from shared.settings import BusSettings, RecordSettings
 
@@ -887,9 +887,7 @@ class Resubscriber:
 
     def close(self) -> None:
         """Stop following and undeclare every followed subscription."""
-        self._stop.set()
-        if self._thread is not None and self._thread is not threading.current_thread():
-            self._thread.join(timeout=2.0)
+        stop_thread(self._stop, self._thread)
         with self._lock:
             for entry in self._watched:
                 entry.closed = True

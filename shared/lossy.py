@@ -31,6 +31,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import zenoh
@@ -42,6 +43,23 @@ HEARTBEAT_PERIOD_S = 0.2
 HEARTBEAT_TIMEOUT_S = 1.0
 HEARTBEAT_PAYLOAD = b"1"
 EVENT_REFRESH_S = 10.0
+
+
+def stop_thread(stop: threading.Event, thread: threading.Thread | None, timeout_s: float = 2.0) -> None:
+    """Set ``stop`` and wait for ``thread`` (unless it is the caller, or was never started)."""
+    stop.set()
+    if thread is not None and thread is not threading.current_thread():
+        thread.join(timeout=timeout_s)
+
+
+@dataclass
+class _EventSub:
+    """One event subscription an :class:`EventRefresher` declares anew."""
+
+    key_expr: str
+    callback: Callable[[zenoh.Sample], None]
+    sub: Any
+    attempts: int = 0
 
 
 class Heartbeat:
@@ -67,9 +85,7 @@ class Heartbeat:
 
     def undeclare(self) -> None:
         """Stop beating (named like a Zenoh entity's, so a bus releases it with the rest)."""
-        self._stop.set()
-        if self._thread is not threading.current_thread():
-            self._thread.join(timeout=2.0)
+        stop_thread(self._stop, self._thread)
 
 
 class AliveMerge:
@@ -137,9 +153,7 @@ class AliveMerge:
             self.expire()
 
     def undeclare(self) -> None:
-        self._stop.set()
-        if self._thread is not threading.current_thread():
-            self._thread.join(timeout=2.0)
+        stop_thread(self._stop, self._thread)
 
 
 class EventRefresher:
@@ -155,14 +169,14 @@ class EventRefresher:
         self._respell = respell
         self._period_s = EVENT_REFRESH_S if period_s is None else period_s
         self._lock = threading.Lock()
-        self._subs: list[list[Any]] = []  # [key_expr, callback, subscriber, attempts]
+        self._subs: list[_EventSub] = []
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
     def declare(self, key_expr: str, callback: Callable[[zenoh.Sample], None]) -> None:
         sub = self._session.declare_subscriber(self._respell(key_expr, 1), callback)
         with self._lock:
-            self._subs.append([key_expr, callback, sub, 0])
+            self._subs.append(_EventSub(key_expr, callback, sub))
             if self._thread is None:
                 self._thread = threading.Thread(target=self._run, name="event-refresh", daemon=True)
                 self._thread.start()
@@ -173,13 +187,14 @@ class EventRefresher:
             for entry in self._subs:
                 if self._session.is_closed():
                     return
-                entry[3] += 1
+                entry.attempts += 1
+                spelled = self._respell(entry.key_expr, entry.attempts + 1)
                 try:
-                    fresh = self._session.declare_subscriber(self._respell(entry[0], entry[3] + 1), entry[1])
+                    fresh = self._session.declare_subscriber(spelled, entry.callback)
                 except zenoh.ZError as exc:
-                    log.warning("%s: could not declare the event subscription again: %s", entry[0], exc)
+                    log.warning("%s: could not declare the event subscription again: %s", entry.key_expr, exc)
                     continue
-                old, entry[2] = entry[2], fresh
+                old, entry.sub = entry.sub, fresh
                 try:
                     old.undeclare()
                 except zenoh.ZError:
@@ -188,20 +203,18 @@ class EventRefresher:
     def declared(self) -> list[tuple[str, int]]:
         """``(key expression declared now, times declared again)`` of each subscription."""
         with self._lock:
-            return [(str(e[2].key_expr), e[3]) for e in self._subs]
+            return [(str(e.sub.key_expr), e.attempts) for e in self._subs]
 
     def _run(self) -> None:
         while not self._stop.wait(self._period_s):
             self.refresh()
 
     def undeclare(self) -> None:
-        self._stop.set()
-        if self._thread is not None and self._thread is not threading.current_thread():
-            self._thread.join(timeout=2.0)
+        stop_thread(self._stop, self._thread)
         with self._lock:
             for entry in self._subs:
                 try:
-                    entry[2].undeclare()
+                    entry.sub.undeclare()
                 except zenoh.ZError:
                     pass
             self._subs.clear()
