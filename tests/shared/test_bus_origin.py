@@ -296,8 +296,18 @@ def test_raw_frames_carry_an_origin_and_replays_are_dropped(net: Net) -> None:
     subscribe_raw(rx, Topic.CAMERA_PREVIEW, lambda rid, b: got.push((rid, b)), decode=bytes, max_bytes=1000)
     capture = Capture(net.attacker, key("r1", Topic.CAMERA_PREVIEW))
     pub = raw_publisher(tx, Topic.CAMERA_PREVIEW)
-    until_delivered(lambda s: pub.put(b"frame %g" % s, s), got)
+    t = until_delivered(lambda s: pub.put(b"frame %g" % s, s), got)
+    # The capture's own subscription may reach the router after the frames above (a race of the test,
+    # seen in CI): keep putting fresh frames until it has one too.
+    for _ in range(200):
+        if capture.samples:
+            break
+        pub.put(b"frame %g" % t, t)
+        t += 1.0
+        time.sleep(0.02)
     assert wait(lambda: len(capture.samples) >= 1)
+    while got.get(0.2) is not None:  # the extra frames, delivered as well
+        pass
     k_expr, payload, att = capture.samples[-1]
     assert att is not None and len(att) == ORIGIN.size
     net.attacker.put(k_expr, payload, attachment=att)
